@@ -11,16 +11,18 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,ros2,lanelet2]'
+	$(BIN)/python -m pip install --quiet -e '.[test,ros2,lanelet2,report]'
 	touch $(STAMP)
 
 setup: $(STAMP)
 
-# Debian packages used by the tests: a Vulkan software renderer for `rerun --screenshot-to`.
+# Debian packages used by the tests: a Vulkan software renderer for `rerun --screenshot-to`, and Chromium
+# for the screenshot of the audit's HTML report.
 # Installed only when missing; needs root (as on CI). Without it the screenshot test skips, saying why.
 system-deps:
 	@missing=""; \
 	dpkg -s mesa-vulkan-drivers >/dev/null 2>&1 || missing="$$missing mesa-vulkan-drivers"; \
+	dpkg -s chromium >/dev/null 2>&1 || missing="$$missing chromium"; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
 	  else echo "note: install$$missing (apt) for the screenshot tests; they skip without it"; fi; \

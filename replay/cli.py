@@ -48,13 +48,18 @@ def _read_options(f):
                      help="JSON or TOML table of tag-name patterns to classes, applied before the defaults."),
         click.option("--batch-messages", type=click.IntRange(min=1), default=64, show_default=True,
                      help="Prediction messages per streamed batch (bounds memory)."),
+        click.option("--map", "map_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+                     help="lanelet2 .osm map, used when the log has no map or its map fails to load."),
     ]
     for o in reversed(opts):
         f = o(f)
     return f
 
 
-def _read_config(topics, time_source, max_gap_s, reference, scenario_map, batch_messages) -> ReadConfig:
+READ_KEYS = ("topics", "time_source", "max_gap_s", "reference", "scenario_map", "batch_messages", "map_file")
+
+
+def _read_config(topics, time_source, max_gap_s, reference, scenario_map, batch_messages, map_file=None) -> ReadConfig:
     try:
         topic_map = TopicMap.parse(list(topics))
     except ValueError as exc:
@@ -66,6 +71,7 @@ def _read_config(topics, time_source, max_gap_s, reference, scenario_map, batch_
         max_gap_s=max_gap_s,
         reference=Reference(reference),
         scenario_map=scenario_map,
+        map_file=map_file,
     )
 
 
@@ -80,6 +86,9 @@ def cli(ctx: click.Context, debug: bool) -> None:
     uqreplay LOG.mcap            the main job (same as `uqreplay run LOG.mcap`)
     uqreplay inspect LOG.mcap    channels, counts, time spans and the role of each
     uqreplay simulate -o F.mcap  write a synthetic drive with two predictor releases
+    uqreplay import av2 ...      convert an Argoverse 2 scenario into a native log
+    uqreplay predict LOG -o F    add a physics baseline's predictions (cv, ctrv, lane)
+    uqreplay audit --baseline A --candidate B LOG...   compare two releases
     uqreplay schemas             list or export the JSON Schemas
     """
     ctx.obj = {"debug": debug}
@@ -143,8 +152,7 @@ def run_cmd(log: Path, out_dir, calibration_file, save_calibration, write_mcap, 
     <stem>.uq.mcap, <stem>.rrd and <stem>.summary.json."""
     from replay.main_job import MainJobOptions, main_job
 
-    read_keys = ("topics", "time_source", "max_gap_s", "reference", "scenario_map", "batch_messages")
-    read_cfg = _read_config(**{k: opts.pop(k) for k in read_keys})
+    read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
     cal_cfg, risk_cfg = _calibration_config(**opts)
     main_job(MainJobOptions(
         log=log, out_dir=out_dir or log.parent, read=read_cfg, calibration=cal_cfg, risk=risk_cfg,
@@ -166,8 +174,7 @@ def calibrate_cmd(logs: tuple[Path, ...], out: Path, **opts) -> None:
     from replay.pipeline import calibrate_logs
     from replay.report import print_calibration_tables
 
-    read_keys = ("topics", "time_source", "max_gap_s", "reference", "scenario_map", "batch_messages")
-    read_cfg = _read_config(**{k: opts.pop(k) for k in read_keys})
+    read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
     cal_cfg, risk_cfg = _calibration_config(**opts)
     with tempfile.TemporaryDirectory(prefix="uqreplay-") as d:
         cf, evaluations = calibrate_logs(list(logs), read_cfg, cal_cfg, risk_cfg, Path(d))
@@ -231,6 +238,79 @@ def simulate_cmd(out: Path, seed: int, duration_s: float | None, num_agents: int
     total = sum(counts.values())
     click.echo(f"wrote {out}: {total} messages ({', '.join(f'{t} {n}' for t, n in sorted(counts.items()))}), "
                f"{out.stat().st_size / 1e6:.1f} MB")
+
+
+@cli.group("import")
+def import_group() -> None:
+    """Convert a dataset into a native-format uqreplay log."""
+
+
+@import_group.command("av2")
+@click.argument("scenario", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("map_json", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("-o", "--out", "out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="Output MCAP file.")
+def import_av2_cmd(scenario: Path, map_json: Path, out: Path) -> None:
+    """Import an Argoverse 2 motion-forecasting SCENARIO (.parquet) and its MAP_JSON (log_map_archive_*.json):
+    tracks, lane map and, where it can be inferred, the scenario class."""
+    from replay.io.av2 import import_av2
+
+    click.echo(import_av2(scenario, map_json, out))
+
+
+@cli.command("predict")
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("-o", "--out", "out", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Output MCAP: a copy of LOG with the baseline's prediction channel added.")
+@click.option("--model", type=click.Choice(["cv", "ctrv", "lane"]), required=True,
+              help="cv: constant velocity; ctrv: yaw-rate and speed modes; lane: lane routes from the map with speed modes.")
+@click.option("--modes", type=click.IntRange(min=1), default=6, show_default=True, help="Modes K per prediction.")
+@click.option("--horizon-s", type=click.FloatRange(min=0.0, min_open=True), default=6.0, show_default=True, help="Prediction horizon.")
+@click.option("--step-s", type=click.FloatRange(min=0.0, min_open=True), default=0.1, show_default=True, help="Time between steps.")
+@click.option("--rate-hz", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Prediction frames per second.  [default: every tracks message]")
+@_read_options
+def predict_cmd(log: Path, out: Path, model: str, modes: int, horizon_s: float, step_s: float, rate_hz, **opts) -> None:
+    """Add a physics-based multimodal baseline's predictions to a copy of LOG (any log with tracks)."""
+    from replay.baselines import BaselineConfig, predict_log
+
+    read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
+    cfg = BaselineConfig(model=model, modes=modes, horizon_s=horizon_s, step_s=step_s, rate_hz=rate_hz)
+    click.echo(predict_log(log, out, cfg, read_cfg))
+
+
+@cli.command("audit")
+@click.argument("logs", nargs=-1, type=click.Path(path_type=Path))
+@click.option("--baseline", help="Baseline predictor, as `inspect` names it (name@version).")
+@click.option("--candidate", help="Candidate predictor, as `inspect` names it (name@version).")
+@click.option("--baseline-logs", multiple=True, type=click.Path(path_type=Path), help="Logs of the baseline release (repeatable).")
+@click.option("--candidate-logs", multiple=True, type=click.Path(path_type=Path), help="Logs of the candidate release, same drives (repeatable).")
+@click.option("--out-dir", type=click.Path(file_okay=False, path_type=Path), default=Path("audit"), show_default=True, help="Output folder.")
+@click.option("--resamples", type=click.IntRange(min=100), default=2000, show_default=True, help="Paired bootstrap resamples.")
+@click.option("--boot-seed", type=int, default=0, show_default=True, help="Seed of the bootstrap.")
+@click.option("--confidence", type=click.FloatRange(0.5, 1.0, min_open=True, max_open=True), default=0.95, show_default=True,
+              help="Confidence level of the intervals on the differences.")
+@click.option("--fail-on", type=click.Choice(["never", "worse", "any-change"]), default="never", show_default=True,
+              help="Exit with status 3 when a verdict is worse (or, with any-change, when anything changed).")
+@click.option("--html/--no-html", "write_html", default=True, show_default=True, help="Write the HTML report (needs the report extra).")
+@click.option("--rrd/--no-rrd", "write_rrd", default=True, show_default=True, help="Write the side-by-side Rerun recording.")
+@_read_options
+@_calibration_options
+def audit_cmd(logs, baseline, candidate, baseline_logs, candidate_logs, out_dir, resamples, boot_seed, confidence, fail_on,
+              write_html, write_rrd, **opts) -> None:
+    """Compare two predictor releases on the same drives: paired bootstrap intervals and a verdict per metric,
+    scenario and alpha; writes audit.json, audit.md and audit.html."""
+    from replay.audit import AuditOptions, run_audit
+
+    read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
+    cal_cfg, risk_cfg = _calibration_config(**opts)
+    code = run_audit(AuditOptions(
+        logs=tuple(logs), baseline=baseline, candidate=candidate, baseline_logs=tuple(baseline_logs),
+        candidate_logs=tuple(candidate_logs), out_dir=out_dir, read=read_cfg, calibration=cal_cfg, risk=risk_cfg,
+        resamples=resamples, boot_seed=boot_seed, confidence=confidence, fail_on=fail_on, write_html=write_html,
+        write_rrd=write_rrd,
+    ))
+    if code:
+        raise click.exceptions.Exit(code)
 
 
 def _raise_interrupt(signum, frame) -> None:
