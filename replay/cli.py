@@ -271,11 +271,11 @@ def import_av2_cmd(scenario: Path, map_json: Path, out: Path) -> None:
 @_read_options
 def predict_cmd(log: Path, out: Path, model: str, modes: int, horizon_s: float, step_s: float, rate_hz, **opts) -> None:
     """Add a physics-based multimodal baseline's predictions to a copy of LOG (any log with tracks)."""
-    from replay.baselines import BaselineConfig, predict_log
+    from replay.baselines import BaselineConfig, BaselineModel, predict_log
 
     read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
-    cfg = BaselineConfig(model=model, modes=modes, horizon_s=horizon_s, step_s=step_s, rate_hz=rate_hz)
-    click.echo(predict_log(log, out, cfg, read_cfg))
+    cfg = BaselineConfig(model=BaselineModel(model), modes=modes, horizon_s=horizon_s, step_s=step_s, rate_hz=rate_hz)
+    click.echo(predict_log(log, out, cfg, read_cfg, warn=lambda w: click.echo(f"uqreplay: warning: {w}", err=True)))
 
 
 @cli.command("audit")
