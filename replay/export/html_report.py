@@ -1,0 +1,617 @@
+"""``audit.html``: the release audit as one self-contained static HTML file.
+
+The page opens offline from disk: no server, no script, no external fetch. CSS is inline and the plots are
+inline SVG drawn by matplotlib (the ``report`` extra, imported only when a report is rendered). It is rendered
+from the audit's JSON result (the dict written to ``audit.json``; see :func:`write_html_report`), in this order:
+
+- a header: baseline against candidate, logs, bootstrap unit and settings, the overall verdict and its counts;
+- the verdict table: one row per metric (and alpha), one column per scenario, each cell coloured by its
+  verdict and showing the difference candidate − baseline with its confidence interval;
+- the plots: the differences with their intervals (a forest plot per metric), reliability curves
+  (calibrated half-width against best-mode MAE, with the fitted reliability model), joint coverage against
+  alpha, mean box area per scenario, and critical times;
+- the full table of comparisons, with the notes.
+
+Text from the result (predictor names, logs, notes) is HTML-escaped. Null, NaN or infinite numbers are shown
+as "—" / "∞" and left out of the plots; a scenario or release missing from the result gives a "no data" panel,
+not an error. The same result gives the same bytes (matplotlib's SVG ids are salted with a fixed string and
+the date is left out).
+
+Examples:
+    >>> from pathlib import Path
+    >>> from replay.export.html_report import write_html_report
+    >>> write_html_report(Path("audit/audit.html"), result)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from replay.errors import InputError
+from replay.io.atomic import atomic_path
+from replay.typing import NDArrayFloat
+
+#: Verdict → label; its CSS class is ``v-<verdict>``. Unknown verdicts get the neutral ``v-other`` style.
+VERDICTS: dict[str, str] = {
+    "better": "better",
+    "worse": "worse",
+    "no_change": "no change",
+    "fail": "fail",
+    "insufficient_data": "insufficient data",
+}
+
+#: Cell background and text colour per verdict (the screenshot test looks for these backgrounds).
+VERDICT_CELL_RGB: dict[str, tuple[str, str]] = {
+    "better": ("#c6efce", "#0b5d1e"),
+    "worse": ("#ffc7ce", "#9c0006"),
+    "no_change": ("#e6e8eb", "#333333"),
+    "fail": ("#dcc1f0", "#4a148c"),
+    "insufficient_data": ("#fff0b3", "#6b5200"),
+}
+
+#: Marker colour per verdict in the plots (darker tones of the cell colours).
+VERDICT_MARK_RGB: dict[str, str] = {
+    "better": "#2e7d32",
+    "worse": "#c62828",
+    "no_change": "#757575",
+    "fail": "#7b1fa2",
+    "insufficient_data": "#e0a800",
+}
+
+#: Release colours, the same in every plot and in the header.
+BASELINE_RGB = "#1f77b4"
+CANDIDATE_RGB = "#ff7f0e"
+
+#: Known metrics: label, unit. Others are shown by name, with the unit read from the suffix.
+METRICS: dict[str, tuple[str, str]] = {
+    "min_ade_m": ("minADE", "m"),
+    "min_fde_m": ("minFDE", "m"),
+    "miss_rate": ("miss rate", ""),
+    "coverage": ("joint coverage", ""),
+    "box_area_m2": ("mean box area", "m²"),
+    "critical_time_s_s": ("critical time, longitudinal", "s"),
+    "critical_time_d_s": ("critical time, lateral", "s"),
+}
+
+
+def metric_label(metric: str) -> tuple[str, str]:
+    """``(label, unit)`` of a metric; unknown metrics keep their name and take the unit from the suffix."""
+    if metric in METRICS:
+        return METRICS[metric]
+    for suffix, unit in (("_m2", "m²"), ("_m", "m"), ("_s", "s")):
+        if metric.endswith(suffix):
+            return metric, unit
+    return metric, ""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The result, parsed once at the edge into typed views.
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _num(value: Any, where: str) -> float | None:
+    """A number of the result as a float (may be ±inf); None for null or NaN.
+
+    Accepts the summary's ``"nan"`` / ``"inf"`` / ``"-inf"`` strings too, since JSON has neither.
+    """
+    if value is None:
+        return None
+    if isinstance(value, str) and value in ("nan", "inf", "-inf"):
+        value = float(value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"audit result: {where} = {value!r} is not a number or null; re-run `uqreplay audit`")
+    x = float(value)
+    return None if math.isnan(x) else x
+
+
+def _array(value: Any, where: str) -> NDArrayFloat | None:
+    """A list of numbers (nulls allowed) as a float array with NaN for nulls; None when absent."""
+    if value is None:
+        return None
+    if not isinstance(value, Sequence) or isinstance(value, str):
+        raise InputError(f"audit result: {where} is not a list of numbers; re-run `uqreplay audit`")
+    out = [_num(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return np.array([np.nan if v is None else v for v in out], dtype=np.float64)
+
+
+def _alpha(key: Any, where: str) -> float:
+    """An alpha key (``"0.1"``) or value as a float in (0, 1)."""
+    try:
+        a = float(key)
+    except (TypeError, ValueError):
+        a = math.nan
+    if not 0.0 < a < 1.0:
+        raise InputError(f"audit result: {where} has key {key!r}, not an alpha such as '0.1'")
+    return a
+
+
+def _mapping(value: Any, where: str) -> Mapping[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise InputError(f"audit result: {where} is a {type(value).__name__}, expected an object")
+    return value
+
+
+@dataclass(frozen=True)
+class Curve:
+    """Reliability data of one scenario, alpha and Frenet direction.
+
+    Attributes:
+        half_width_m: (T,) calibrated half-widths, NaN where null or infinite.
+        mae_m: (T,) best-mode MAE per step, NaN where null.
+        fit_m: (T,) fitted half-widths RM(mae_t) of the reliability model, or None without a fit.
+        family: the fitted family (``"P"``, ``"PSD"``, ...), "" when unknown.
+    """
+
+    half_width_m: NDArrayFloat
+    mae_m: NDArrayFloat
+    fit_m: NDArrayFloat | None
+    family: str
+
+
+@dataclass(frozen=True)
+class Release:
+    """One release's per-scenario results, keyed by ``(scenario, alpha)`` (and direction ``"s"``/``"d"``)."""
+
+    key: str
+    step_s: float | None
+    horizon_steps: int | None
+    coverage: Mapping[tuple[str, float], float | None]
+    box_area_m2: Mapping[tuple[str, float], float | None]
+    critical_time_s: Mapping[tuple[str, float, str], float | None]
+    reliability: Mapping[tuple[str, float, str], Curve]
+    points: Mapping[str, Mapping[str, float | None]]
+
+    @property
+    def horizon_s(self) -> float | None:
+        """The prediction horizon T · step_s, when both are known."""
+        if self.step_s is None or self.horizon_steps is None:
+            return None
+        return self.step_s * self.horizon_steps
+
+    @classmethod
+    def from_json(cls, key: str, block: Any) -> Release:
+        """Parse ``releases[key]`` of the result."""
+        where = f"releases[{key!r}]"
+        block = _mapping(block, where)
+        coverage, area, crit, rel = {}, {}, {}, {}
+        for name, target in (("coverage", coverage), ("box_area_m2", area)):
+            for sc, by_alpha in _mapping(block.get(name), f"{where}.{name}").items():
+                for ak, v in _mapping(by_alpha, f"{where}.{name}.{sc}").items():
+                    target[(sc, _alpha(ak, f"{where}.{name}.{sc}"))] = _num(v, f"{where}.{name}.{sc}.{ak}")
+        for sc, by_alpha in _mapping(block.get("critical_time_s"), f"{where}.critical_time_s").items():
+            for ak, sd in _mapping(by_alpha, f"{where}.critical_time_s.{sc}").items():
+                a = _alpha(ak, f"{where}.critical_time_s.{sc}")
+                for c, v in _mapping(sd, f"{where}.critical_time_s.{sc}.{ak}").items():
+                    crit[(sc, a, c)] = _num(v, f"{where}.critical_time_s.{sc}.{ak}.{c}")
+        for sc, by_alpha in _mapping(block.get("reliability"), f"{where}.reliability").items():
+            for ak, sd in _mapping(by_alpha, f"{where}.reliability.{sc}").items():
+                a = _alpha(ak, f"{where}.reliability.{sc}")
+                for c, d in _mapping(sd, f"{where}.reliability.{sc}.{ak}").items():
+                    w = f"{where}.reliability.{sc}.{ak}.{c}"
+                    d = _mapping(d, w)
+                    hw, mae = _array(d.get("half_width_m"), f"{w}.half_width_m"), _array(d.get("mae_m"), f"{w}.mae_m")
+                    if hw is None or mae is None:
+                        continue
+                    if hw.shape != mae.shape:
+                        raise InputError(f"audit result: {w}: half_width_m has {hw.size} steps, mae_m {mae.size}")
+                    # The fitted half-widths at mae_m; accept a clearer name too.
+                    fit = _array(d.get("fit_mae_m", d.get("fit_half_width_m")), f"{w}.fit_mae_m")
+                    if fit is not None and fit.shape != mae.shape:
+                        raise InputError(f"audit result: {w}: fit_mae_m has {fit.size} steps, mae_m {mae.size}")
+                    hw = np.where(np.isfinite(hw), hw, np.nan)
+                    fit = None if fit is None else np.where(np.isfinite(fit), fit, np.nan)
+                    rel[(sc, a, c)] = Curve(hw, mae, fit, str(d.get("family") or ""))
+        points = {
+            sc: {m: _num(v, f"{where}.points.{sc}.{m}") for m, v in _mapping(pm, f"{where}.points.{sc}").items()}
+            for sc, pm in _mapping(block.get("points"), f"{where}.points").items()
+        }
+        step_s = _num(block.get("step_s"), f"{where}.step_s")
+        horizon = _num(block.get("horizon_steps"), f"{where}.horizon_steps")
+        horizon_steps = None if horizon is None or not math.isfinite(horizon) else int(horizon)
+        return cls(key, step_s, horizon_steps, coverage, area, crit, rel, points)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One row of ``comparisons``: a metric of one scenario (and alpha), both releases and the difference."""
+
+    metric: str
+    scenario: str
+    alpha: float | None
+    baseline: float | None
+    candidate: float | None
+    diff: float | None
+    ci: tuple[float | None, float | None] | None
+    lower_is_better: bool
+    verdict: str
+    n_units: int | None
+    note: str
+
+    @classmethod
+    def from_json(cls, i: int, row: Any) -> Comparison:
+        """Parse ``comparisons[i]``."""
+        where = f"comparisons[{i}]"
+        row = _mapping(row, where)
+        for name in ("metric", "scenario", "verdict"):
+            if not isinstance(row.get(name), str):
+                raise InputError(f"audit result: {where}.{name} is missing or not a string; re-run `uqreplay audit`")
+        ci = row.get("ci")
+        if ci is not None:
+            if not isinstance(ci, Sequence) or isinstance(ci, str) or len(ci) != 2:
+                raise InputError(f"audit result: {where}.ci = {ci!r} is not [lo, hi] or null")
+            ci = (_num(ci[0], f"{where}.ci[0]"), _num(ci[1], f"{where}.ci[1]"))
+        alpha = row.get("alpha")
+        n = _num(row.get("n_units"), f"{where}.n_units")
+        return cls(
+            metric=row["metric"], scenario=row["scenario"],
+            alpha=None if alpha is None else _num(alpha, f"{where}.alpha"),
+            baseline=_num(row.get("baseline"), f"{where}.baseline"),
+            candidate=_num(row.get("candidate"), f"{where}.candidate"),
+            diff=_num(row.get("diff"), f"{where}.diff"), ci=ci,
+            lower_is_better=bool(row.get("lower_is_better", True)), verdict=row["verdict"],
+            n_units=None if n is None or not math.isfinite(n) else int(n), note=str(row.get("note") or ""),
+        )
+
+
+@dataclass(frozen=True)
+class AuditView:
+    """The whole result, parsed: what the page and the plots read."""
+
+    baseline: str
+    candidate: str
+    scenarios: tuple[str, ...]
+    alphas: tuple[float, ...]
+    releases: tuple[Release | None, Release | None]  # (baseline, candidate); None when absent
+    comparisons: tuple[Comparison, ...]
+    summary: Mapping[str, Any]
+    meta: Mapping[str, Any]
+
+    @classmethod
+    def from_result(cls, result: Any) -> AuditView:
+        """Parse the audit's JSON result.
+
+        Raises:
+            InputError: a required field (baseline, candidate) is missing, or a field has the wrong type.
+        """
+        result = _mapping(result, "the result")
+        for name in ("baseline", "candidate"):
+            if not isinstance(result.get(name), str) or not result[name]:
+                raise InputError(f"audit result: field {name!r} is missing or not a predictor name; re-run `uqreplay audit`")
+        comparisons = result.get("comparisons") or []
+        if not isinstance(comparisons, Sequence) or isinstance(comparisons, str):
+            raise InputError("audit result: 'comparisons' is not a list")
+        rows = tuple(Comparison.from_json(i, r) for i, r in enumerate(comparisons))
+        scenarios = [str(s) for s in result.get("scenarios") or []]
+        for r in rows:  # a scenario that only appears in the comparisons still gets a column
+            if r.scenario not in scenarios:
+                scenarios.append(r.scenario)
+        listed = result.get("alphas") or []
+        if not isinstance(listed, Sequence) or isinstance(listed, str):
+            raise InputError(f"audit result: 'alphas' = {listed!r} is not a list of numbers")
+        alphas = sorted({_alpha(a, "alphas") for a in listed} | {r.alpha for r in rows if r.alpha is not None},
+                        reverse=True)
+        blocks = _mapping(result.get("releases"), "releases")
+        releases = tuple(
+            Release.from_json(result[name], blocks[result[name]]) if result[name] in blocks else None
+            for name in ("baseline", "candidate")
+        )
+        return cls(result["baseline"], result["candidate"], tuple(scenarios), tuple(alphas), releases,  # type: ignore[arg-type]
+                   rows, _mapping(result.get("summary"), "summary"), result)
+
+    @property
+    def plot_scenarios(self) -> tuple[str, ...]:
+        """The scenarios that either release has data for (all of them when neither has any)."""
+        have = {k[0] for r in self.releases if r is not None
+                for table in (r.coverage, r.box_area_m2, r.critical_time_s, r.reliability) for k in table}
+        have |= {sc for r in self.releases if r is not None for sc in r.points}
+        return tuple(sc for sc in self.scenarios if sc in have) or self.scenarios
+
+    @property
+    def display_alpha(self) -> float | None:
+        """The alpha of the one-alpha plots: 0.1 when audited, else the middle one (as the viewers)."""
+        if not self.alphas:
+            return None
+        return 0.1 if 0.1 in self.alphas else sorted(self.alphas)[len(self.alphas) // 2]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# HTML.
+# ---------------------------------------------------------------------------------------------------------------
+
+_CSS = """
+:root { --base: %(base)s; --cand: %(cand)s; }
+* { box-sizing: border-box; }
+body { margin: 0; padding: 24px 32px 48px; font: 14px/1.45 "DejaVu Sans", "Helvetica Neue", Arial, sans-serif;
+       color: #1d2125; background: #ffffff; }
+h1 { font-size: 24px; margin: 0 0 6px; }
+h2 { font-size: 19px; margin: 32px 0 6px; padding-bottom: 4px; border-bottom: 2px solid #d0d4d9; }
+p.caption { margin: 4px 0 12px; color: #4a5058; max-width: 1100px; }
+.rel { font-weight: bold; padding: 1px 6px; border-radius: 4px; color: #ffffff; }
+.rel.base { background: var(--base); } .rel.cand { background: var(--cand); }
+header { border: 1px solid #d0d4d9; border-radius: 8px; padding: 16px 20px; background: #f7f8fa; }
+.overall { display: inline-block; margin: 8px 0; padding: 6px 14px; border-radius: 6px; font-size: 17px;
+           font-weight: bold; }
+.counts span { display: inline-block; margin-right: 10px; padding: 2px 8px; border-radius: 4px; }
+dl.meta { display: grid; grid-template-columns: max-content 1fr max-content 1fr; gap: 2px 16px; margin: 10px 0 0; }
+dl.meta dt { color: #4a5058; } dl.meta dd { margin: 0; font-family: "DejaVu Sans Mono", monospace; font-size: 13px; }
+table { border-collapse: collapse; margin: 8px 0; }
+th, td { border: 1px solid #c4c9cf; padding: 4px 8px; text-align: center; vertical-align: middle; }
+th { background: #eef0f3; font-weight: 600; }
+td.metric { text-align: left; white-space: nowrap; background: #f7f8fa; }
+table.verdicts td.v { min-width: 128px; font-size: 12.5px; line-height: 1.3; }
+table.verdicts td.v span { display: block; } table.verdicts td.v span.ci { font-size: 11.5px; opacity: 0.85; }
+table.verdicts td.metric { white-space: normal; max-width: 190px; }
+table.verdicts td.v b { display: block; font-size: 12px; text-transform: uppercase; letter-spacing: 0.03em; }
+table.details td { font-size: 12.5px; white-space: nowrap; }
+table.details td.note { text-align: left; max-width: 420px; white-space: normal; }
+.num { font-family: "DejaVu Sans Mono", monospace; white-space: nowrap; }
+.legend span { display: inline-block; margin: 0 8px 0 0; padding: 2px 8px; border-radius: 4px; font-size: 12.5px; }
+.plots { display: grid; grid-template-columns: repeat(auto-fill, minmax(420px, 1fr)); gap: 12px 20px;
+         align-items: start; }
+figure { margin: 0; } figure svg { width: 100%%; height: auto; display: block; }
+figure.wide { grid-column: 1 / -1; } figure.wide svg { max-width: 1300px; }
+.nodata { color: #6b7178; font-style: italic; }
+ul.notes { margin: 10px 0 0; padding-left: 20px; color: #6b4e00; }
+footer { margin-top: 36px; color: #6b7178; font-size: 12px; }
+%(verdicts)s
+"""
+
+
+def _css() -> str:
+    rules = [f".v-{v} {{ background: {bg}; color: {fg}; }}" for v, (bg, fg) in VERDICT_CELL_RGB.items()]
+    rules.append(".v-other { background: #ffffff; color: #333333; }")
+    rules.append(".v-mixed { background: #ffe0b2; color: #7a3e00; }")
+    return _CSS % {"base": BASELINE_RGB, "cand": CANDIDATE_RGB, "verdicts": "\n".join(rules)}
+
+
+def _e(x: Any) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _vclass(verdict: str) -> str:
+    return f"v-{verdict}" if verdict in VERDICT_CELL_RGB else "v-other"
+
+
+def fmt_num(x: float | None, digits: int = 3) -> str:
+    """A number for the page: 3 significant digits, ``—`` for null, ``∞`` for infinity, a real minus sign."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    if math.isinf(x):
+        return "∞" if x > 0 else "−∞"
+    if x != 0 and (abs(x) >= 1e5 or abs(x) < 1e-3):
+        s = f"{x:.{digits - 1}e}"
+    else:
+        s = f"{x:.{digits}g}" if abs(x) < 10 ** digits else f"{x:.0f}"
+    return s.replace("-", "−")
+
+
+def fmt_ci(ci: tuple[float | None, float | None] | None) -> str:
+    """``[lo, hi]`` for the page, ``—`` without an interval."""
+    if ci is None:
+        return "—"
+    return f"[{fmt_num(ci[0])}, {fmt_num(ci[1])}]"
+
+
+def _alpha_text(alpha: float | None) -> str:
+    return "" if alpha is None else f"α = {alpha:g}"
+
+
+def _header(view: AuditView) -> str:
+    m, s = view.meta, view.summary
+    overall = str(s.get("verdict") or "unknown")
+    cls = "v-mixed" if overall == "mixed" else _vclass(overall)
+    counts = {v: s.get(v) for v in ("worse", "better", "fail", "no_change")}
+    n_insufficient = s.get("insufficient_data")  # older results count it only in the comparisons
+    counts["insufficient_data"] = (n_insufficient if n_insufficient is not None
+                                   else sum(r.verdict == "insufficient_data" for r in view.comparisons))
+    count_html = "".join(
+        f'<span class="{_vclass(v)}">{_e(VERDICTS[v])}: {_e(c if c is not None else "—")}</span>' for v, c in counts.items()
+    )
+    logs = m.get("logs") or []
+    logs_text = ", ".join(str(x) for x in logs) if isinstance(logs, Sequence) and not isinstance(logs, str) else str(logs)
+    conf = m.get("confidence")
+    rows = [
+        ("logs", logs_text or "—"),
+        ("bootstrap unit", f"{m.get('unit', '—')} ({m.get('n_units', '—')} units)"),
+        ("resamples", f"{m.get('resamples', '—')} (seed {m.get('boot_seed', '—')})"),
+        ("confidence", f"{conf:g}" if isinstance(conf, (int, float)) else "—"),
+        ("method", m.get("method", "—")),
+        *_optional_rows(m),
+        ("alphas", ", ".join(f"{a:g}" for a in view.alphas) or "—"),
+        ("scenarios", ", ".join(view.scenarios) or "—"),
+        ("tool version", m.get("tool_version", "—")),
+        ("created (UTC)", m.get("created_utc", "—")),
+    ]
+    dl = "".join(f"<dt>{_e(k)}</dt><dd>{_e(v)}</dd>" for k, v in rows)
+    notes = m.get("notes")
+    notes_html = ""
+    if isinstance(notes, Sequence) and not isinstance(notes, str) and notes:
+        notes_html = '<ul class="notes">' + "".join(f"<li>{_e(n)}</li>" for n in notes) + "</ul>"
+    return (
+        f'<header><h1>Release audit: <span class="rel base">{_e(view.baseline)}</span> (baseline) vs '
+        f'<span class="rel cand">{_e(view.candidate)}</span> (candidate)</h1>'
+        f'<div class="overall {cls}" id="overall">overall verdict: {_e(overall.replace("_", " "))}</div>'
+        f'<div class="counts">{count_html}</div><dl class="meta">{dl}</dl>{notes_html}</header>'
+    )
+
+
+def _optional_rows(m: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """Header rows of the keys the audit adds beyond the agreed contract, when present."""
+    rows = []
+    if m.get("multiplicity") is not None:
+        levels = [f"{k} {m[key]:g}" for k, key in (("family", "family_confidence"), ("per comparison", "per_comparison_level"))
+                  if isinstance(m.get(key), (int, float)) and not isinstance(m.get(key), bool)]
+        rows.append(("multiplicity", f"{m['multiplicity']}" + (f" ({', '.join(levels)})" if levels else "")))
+    if m.get("n_instances") is not None:
+        rows.append(("paired instances", str(m["n_instances"])))
+    if m.get("split_seed") is not None:
+        rows.append(("split seed", str(m["split_seed"])))
+    return rows
+
+
+def _legend() -> str:
+    return '<div class="legend">' + "".join(
+        f'<span class="{_vclass(v)}">{_e(label)}</span>' for v, label in VERDICTS.items()
+    ) + "</div>"
+
+
+def table_rows(view: AuditView) -> list[tuple[str, float | None]]:
+    """The (metric, alpha) rows of the verdict table, in first-appearance order of the metrics."""
+    seen: dict[tuple[str, float | None], None] = {}
+    order = {m: i for i, m in enumerate(METRICS)}
+    for r in sorted(view.comparisons, key=lambda r: (order.get(r.metric, len(order)), r.metric,
+                                                   -(r.alpha if r.alpha is not None else math.inf))):
+        seen.setdefault((r.metric, r.alpha), None)
+    return list(seen)
+
+
+def _verdict_table(view: AuditView) -> str:
+    cells = {(r.metric, r.alpha, r.scenario): r for r in view.comparisons}
+    head = "<tr><th>metric</th><th>alpha</th>" + "".join(f"<th>{_e(sc)}</th>" for sc in view.scenarios) + "</tr>"
+    body = []
+    for metric, alpha in table_rows(view):
+        label, unit = metric_label(metric)
+        tds = []
+        for sc in view.scenarios:
+            r = cells.get((metric, alpha, sc))
+            if r is None:
+                tds.append('<td class="nodata">no data</td>')
+                continue
+            u = f" {unit}" if unit and r.diff is not None and math.isfinite(r.diff) else ""
+            title = f"{r.note} " if r.note else ""
+            title += f"baseline {fmt_num(r.baseline)}, candidate {fmt_num(r.candidate)}"
+            tds.append(
+                f'<td class="v {_vclass(r.verdict)}" title="{_e(title)}"><b>{_e(VERDICTS.get(r.verdict, r.verdict))}</b>'
+                f'<span class="num">Δ {_e(fmt_num(r.diff))}{_e(u)}</span><span class="num ci">{_e(fmt_ci(r.ci))}</span></td>'
+            )
+        unit_txt = f" ({unit})" if unit else ""
+        body.append(f'<tr><td class="metric">{_e(label + unit_txt)}</td><td>{_e(f"{alpha:g}" if alpha is not None else "—")}</td>'
+                    + "".join(tds) + "</tr>")
+    if not body:
+        return '<p class="nodata">The result has no comparisons.</p>'
+    return f'<table class="verdicts" id="verdict-table">{head}{"".join(body)}</table>'
+
+
+def _details_table(view: AuditView) -> str:
+    head = ("<tr><th>metric</th><th>scenario</th><th>alpha</th><th>baseline</th><th>candidate</th>"
+            "<th>Δ candidate − baseline</th><th>CI</th><th>better when</th><th>verdict</th><th>units</th><th>note</th></tr>")
+    body = []
+    for metric, alpha in table_rows(view):
+        for r in (r for r in view.comparisons if r.metric == metric and r.alpha == alpha):
+            label, unit = metric_label(metric)
+            body.append(
+                f"<tr><td class=\"metric\">{_e(label)}{_e(f' ({unit})' if unit else '')}</td><td>{_e(r.scenario)}</td>"
+                f"<td>{_e(f'{alpha:g}' if alpha is not None else '—')}</td>"
+                f'<td class="num">{_e(fmt_num(r.baseline))}</td><td class="num">{_e(fmt_num(r.candidate))}</td>'
+                f'<td class="num">{_e(fmt_num(r.diff))}</td><td class="num">{_e(fmt_ci(r.ci))}</td>'
+                f"<td>{'lower' if r.lower_is_better else 'higher'}</td>"
+                f'<td class="{_vclass(r.verdict)}">{_e(VERDICTS.get(r.verdict, r.verdict))}</td>'
+                f"<td>{_e(r.n_units if r.n_units is not None else '—')}</td><td class=\"note\">{_e(r.note)}</td></tr>"
+            )
+    if not body:
+        return '<p class="nodata">The result has no comparisons.</p>'
+    return f'<table class="details" id="details-table">{head}{"".join(body)}</table>'
+
+
+def _figure(fig_id: str, svg: str, caption: str = "", wide: bool = False) -> str:
+    cls = ' class="wide"' if wide else ""
+    cap = f'<figcaption class="caption">{_e(caption)}</figcaption>' if caption else ""
+    return f'<figure id="{_e(fig_id)}"{cls}>{svg}{cap}</figure>'
+
+
+def render_html_report(result: Mapping[str, Any]) -> str:
+    """The HTML page of an audit result, as a string (pure; see :func:`write_html_report`).
+
+    Args:
+        result: the audit's JSON result (the agreed contract; extra keys are ignored).
+
+    Returns:
+        The complete, self-contained HTML document.
+
+    Raises:
+        InputError: the result lacks the release names or has a field of the wrong type.
+        ConfigError: matplotlib (the ``report`` extra) is not installed.
+    """
+    from replay.export import html_plots
+
+    view = AuditView.from_result(result)
+    plots = html_plots.render_all(view)  # raises ConfigError without matplotlib, before any output
+    a = view.display_alpha
+    a_txt = f" at α = {a:g}" if a is not None else ""
+    missing = [sc for sc in view.scenarios if sc not in view.plot_scenarios]
+    no_data = f" No release data for: {', '.join(missing)}." if missing else ""
+    forest = "".join(_figure(f"forest-{i}", svg) for i, svg in enumerate(plots.forest))
+    sections = [
+        _header(view),
+        "<h2>Verdicts</h2>",
+        '<p class="caption">Each cell: the verdict and the difference Δ = candidate − baseline with its '
+        f"{_e(_pct(view.meta.get('confidence')))} paired-bootstrap confidence interval"
+        f"{' (simultaneous over all comparisons)' if view.meta.get('multiplicity') == 'simultaneous' else ''}. "
+        "A coverage shortfall is a failure whatever the area. Hover a cell for the note and both values.</p>",
+        _legend(),
+        _verdict_table(view),
+        "<h2>Differences with their confidence intervals</h2>",
+        '<p class="caption">One panel per metric: Δ = candidate − baseline (dot) and its interval (bar), coloured '
+        "by verdict; the dashed line is no difference.</p>",
+        f'<div class="plots">{forest}</div>',
+        f"<h2>Reliability curves{_e(a_txt)}</h2>",
+        _figure("reliability", plots.reliability,
+                f"Per scenario and Frenet direction{a_txt}: the calibrated half-width q_t against the best-mode MAE "
+                "x_t at each horizon step (dots), and the fitted reliability model q = RM(x) used for the risk "
+                f"(line; the family is named in each panel).{no_data}", wide=True),
+        "<h2>Coverage against alpha</h2>",
+        _figure("coverage", plots.coverage,
+                "Joint coverage on the held-out instances per scenario; the dashed diagonal is the target 1 − α. "
+                f"Points below it under-cover; a ring marks a coverage failure of the candidate.{no_data}", wide=True),
+        "<h2>Mean box area per scenario</h2>",
+        _figure("area", plots.area, "Mean area of the prediction box 4·q_s·q_d over the horizon, per alpha. "
+                f"n/a: no finite area (too little calibration data).{no_data}", wide=True),
+        "<h2>Critical times</h2>",
+        _figure("critical", plots.critical,
+                "Horizon up to which the prediction is reliable, from the longitudinal (s) and lateral (d) risk, "
+                f"per alpha; the dashed line is the prediction horizon, 0 marks a prediction unreliable from the first "
+                f"step.{no_data}", wide=True),
+        "<h2>All comparisons</h2>",
+        _details_table(view),
+        f"<footer>uqreplay {_e(view.meta.get('tool_version', ''))} · release audit · generated from the audit "
+        f"JSON result created {_e(view.meta.get('created_utc', '—'))} (UTC). Self-contained: no scripts, no network.</footer>",
+    ]
+    title = f"uqreplay audit: {view.baseline} vs {view.candidate}"
+    return (
+        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">\n'
+        f"<title>{_e(title)}</title>\n<style>{_css()}</style>\n</head>\n<body>\n"
+        + "\n".join(sections)
+        + "\n</body>\n</html>\n"
+    )
+
+
+def _pct(conf: Any) -> str:
+    if isinstance(conf, (int, float)) and not isinstance(conf, bool) and 0 < conf < 1:
+        return f"{100 * conf:g}%"
+    return ""
+
+
+def write_html_report(path: Path, result: Mapping[str, Any]) -> None:
+    """Render the audit result and write it atomically to ``path`` (UTF-8).
+
+    Args:
+        path: the output file, usually ``OUT_DIR/audit.html``.
+        result: the audit's JSON result.
+
+    Raises:
+        InputError: the result is malformed (one line naming the field).
+        ConfigError: matplotlib is not installed: ``pip install 'uqreplay[report]'``.
+    """
+    text = render_html_report(result)
+    with atomic_path(Path(path)) as tmp:
+        tmp.write_text(text, encoding="utf-8")
