@@ -15,7 +15,8 @@ class Role(enum.Enum):
     """What uqreplay does with a channel."""
 
     MAP = "map"
-    TRACKS = "tracks"  # the ego is one of the tracked agents (TrackedObjects.ego_id)
+    TRACKS = "tracks"  # native: the ego is one of the tracked agents (TrackedObjects.ego_id)
+    EGO = "ego"  # a channel holding only the ego's state (ROS 2 nav_msgs/Odometry); read into the tracks
     PREDICTIONS = "predictions"
     SCENARIO = "scenario"
     IGNORED = "ignored"

@@ -20,10 +20,12 @@ from replay.align import align
 from replay.config import ReadConfig
 from replay.conformal import CalibrationFile
 from replay.evaluation import CalibrationConfig, Evaluation, Instances, evaluate
-from replay.io.aligned_store import AlignedWriter, StoreMeta, read_columns
+from replay.io.aligned_store import AlignedWriter, StoreMeta, iter_rows, read_columns
 from replay.io.log import LogContents, iter_prediction_batches, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
-from replay.model import SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, ScenarioClass, ScenarioTags
+from replay.model import (
+    SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, PredictorId, ScenarioClass, ScenarioTags,
+)
 from replay.reliability import DEFAULT_FAMILIES, Family, RiskConfig
 from replay.scenarios import ScenarioMap, classes_from_map, classes_from_tags
 
@@ -146,27 +148,29 @@ def run_alignment(
     contents = read_log(path, cfg)
     scenario_map = ScenarioMap.load(cfg.scenario_map) if cfg.scenario_map else ScenarioMap()
     work_dir = Path(tempfile.mkdtemp(prefix="uqreplay-")) if work_dir is None else work_dir
-    writers: dict[str, AlignedWriter] = {}
+    stores: dict[str, _PredictorStore] = {}
     counts: dict[str, Counts] = defaultdict(Counts)
+    keys_of_topic: dict[str, list[str]] = defaultdict(list)
     report = ReadReport(path)
     try:
         for info, batch in iter_prediction_batches(contents, cfg, report):
-            key = info.predictor
+            # One key per channel and configuration (T, step_s, first_step): see replay.io.log.
+            key = batch.predictor.key
             aligned, nonfinite = align_batch(batch, contents, cfg, scenario_map)
             counts[key].add(aligned.scenario, aligned.completeness, nonfinite)
             counts[key].messages += int(np.unique(batch.log_time_ns).size)
-            if key not in writers:
-                safe = "".join(ch if ch.isalnum() or ch in "-_.@" else "_" for ch in key)
-                meta = StoreMeta(key, batch.num_modes, batch.num_steps, batch.step_s, batch.first_step)
-                writers[key] = AlignedWriter(work_dir / f"{safe}.parquet", meta)
-            writers[key].write(aligned, keep=~nonfinite)
+            if key not in stores:
+                keys_of_topic[info.topic].append(key)
+                stores[key] = _PredictorStore(work_dir, key, batch)
+            stores[key].write(aligned, keep=~nonfinite)
             if progress is not None:
                 progress(batch.num_instances)
     finally:
-        for w in writers.values():
-            w.close()
+        for st in stores.values():
+            st.close()
+    kinds = ("complete", "partial", "no_future", "dropped_nonfinite")
     for info in contents.prediction_channels:
-        require_nonempty(info, sum(counts[info.predictor].total(k) for k in ("complete", "partial", "no_future", "dropped_nonfinite")))
+        require_nonempty(info, sum(counts[k].total(kind) for k in keys_of_topic.get(info.topic, []) for kind in kinds))
     warnings = list(contents.warnings) + [w for w in report.warnings if w not in contents.warnings]
     for key, c in counts.items():
         dropped = c.total("dropped_nonfinite")
@@ -175,10 +179,87 @@ def run_alignment(
     return AlignmentResult(
         contents=contents,
         counts=dict(counts),
-        stores={k: w.path for k, w in writers.items()},
-        metas={k: w.meta for k, w in writers.items()},
+        stores={k: st.path for k, st in stores.items()},
+        metas={k: st.meta for k, st in stores.items()},
         scenario_source="tags" if len(contents.tags) else "map",
         warnings=warnings,
+    )
+
+
+class _PredictorStore:
+    """The aligned table of one predictor key, robust to a mode count K that varies between batches.
+
+    Batches go to one Parquet part per distinct K (each part padded to its own K). On close, if the key saw
+    more than one K, the parts are streamed back and rewritten into one table padded with NaN (and a False
+    mode mask) to the largest K. T, step_s and first_step are fixed per key: the reader gives every
+    configuration its own key. With a constant K (the usual case) nothing is rewritten.
+    """
+
+    def __init__(self, work_dir: Path, key: str, first: PredictionBatch) -> None:
+        safe = "".join(ch if ch.isalnum() or ch in "-_.@" else "_" for ch in key)
+        work_dir.mkdir(parents=True, exist_ok=True)
+        self.path = work_dir / f"{safe}.parquet"
+        self._stem = work_dir / safe
+        self._base = StoreMeta(key, first.num_modes, first.num_steps, first.step_s, first.first_step)
+        self._parts: dict[int, AlignedWriter] = {}
+        self.meta = self._base
+
+    def write(self, aligned: Aligned, keep: np.ndarray) -> None:
+        """Append a batch (rows where ``keep``) to the part of its K."""
+        k = aligned.predictions.num_modes
+        if k not in self._parts:
+            meta = StoreMeta(self._base.predictor, k, self._base.num_steps, self._base.step_s, self._base.first_step)
+            self._parts[k] = AlignedWriter(self._stem.with_name(f"{self._stem.name}.K{k}.parquet"), meta)
+        self._parts[k].write(aligned, keep=keep)
+
+    def close(self) -> None:
+        """Finish the parts and merge them into ``self.path``, padded to the largest K."""
+        for w in self._parts.values():
+            w.close()
+        written = {k: w for k, w in self._parts.items() if w.rows}
+        if not written:
+            return  # nothing kept (every instance dropped): as before, the table is never created
+        k_max = max(written)
+        self.meta = StoreMeta(self._base.predictor, k_max, self._base.num_steps, self._base.step_s, self._base.first_step)
+        if len(written) == 1:
+            written[k_max].path.replace(self.path)
+        else:
+            out = AlignedWriter(self.path, self.meta)
+            try:
+                for k in sorted(written):
+                    for rows in iter_rows(written[k].path):
+                        out.write(_aligned_from_rows(rows, written[k].meta))
+            finally:
+                out.close()
+        for w in self._parts.values():
+            w.path.unlink(missing_ok=True)
+        self._parts = {}
+
+
+def _aligned_from_rows(rows: dict[str, np.ndarray], meta: StoreMeta) -> Aligned:
+    """Stored rows back as :class:`Aligned` (to rewrite them at another K)."""
+    batch = PredictionBatch(
+        predictor=PredictorId.parse(meta.predictor),
+        step_s=meta.step_s,
+        first_step=meta.first_step,
+        t0_ns=rows["t0_ns"].astype(np.int64),
+        log_time_ns=rows["log_time_ns"].astype(np.int64),
+        agent_id=rows["agent_id"],
+        xy_m=rows["pred_xy_m"].astype(np.float64),
+        mode_prob=rows["mode_prob"].astype(np.float64),
+        mode_mask=rows["mode_mask"].astype(bool),
+    )
+    return Aligned(
+        predictions=batch,
+        agent_index=rows["agent_index"].astype(np.int64),
+        gt_xy_m=rows["gt_xy_m"].astype(np.float64),
+        gt_valid=rows["gt_valid"].astype(bool),
+        completeness=rows["completeness"].astype(np.int64),
+        scenario=rows["scenario"].astype(np.int64),
+        pred_sd_m=rows["pred_sd_m"].astype(np.float64),
+        gt_sd_m=rows["gt_sd_m"].astype(np.float64),
+        err_sd_m=rows["err_sd_m"].astype(np.float64),
+        route_id=rows["route_id"].astype(np.int64),
     )
 
 

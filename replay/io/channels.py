@@ -1,7 +1,11 @@
 """Find the channels of a log and give each a role: map, tracks, predictions, scenario tags, or ignored.
 
 Roles are found by schema name; ``--topic ROLE=NAME`` overrides them. Each input convention (native JSON,
-and later ROS 2 Autoware) is one small adapter implementing :class:`ChannelClassifier`.
+ROS 2 Autoware) is one small adapter implementing :class:`ChannelClassifier`.
+
+When several Autoware channels have the same role, the one on Autoware's default topic is used and the
+others are ignored with the reason (several prediction channels with none on the default topic stay
+several predictors). ``--topic`` selects channels explicitly for every role, ``ego`` included.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ from pathlib import Path
 from typing import Protocol
 
 from replay.config import Role, TopicMap
-from replay.io import native
+from replay.io import autoware, native
 from replay.io.mcap_source import ReadReport, iter_messages, read_summary
 
 
@@ -62,7 +66,7 @@ class NativeClassifier:
         return None
 
 
-CLASSIFIERS: list[ChannelClassifier] = [NativeClassifier()]
+CLASSIFIERS: list[ChannelClassifier] = [NativeClassifier(), autoware.AutowareClassifier()]
 
 
 def _classify(schema_name: str, schema_encoding: str, message_encoding: str) -> tuple[Role, str, str]:
@@ -129,13 +133,48 @@ def scan_channels(path: Path, topics: TopicMap, full_scan: bool, report: ReadRep
         schema_name = schema.name if schema is not None else ""
         schema_encoding = schema.encoding if schema is not None else ""
         role, why, convention = _classify(schema_name, schema_encoding, ch.message_encoding)
+        if convention == autoware.CONVENTION:
+            problem, fatal = autoware.schema_problem(schema_name, schema_encoding, schema.data)
+            if problem and fatal:
+                role, why, convention = Role.IGNORED, f"embedded schema {schema_name} ({schema_encoding}): {problem}", ""
+            elif problem:
+                why = problem
         info = ChannelInfo(
             cid, ch.topic, schema_name, schema_encoding, ch.message_encoding, st.count, st.start, st.end,
             role, why, convention=convention,
         )
         infos.append(_apply_overrides(info, topics))
+    infos = _prefer_default_topics(infos, topics)
     infos = [_name_predictor(i, path, channels, stats) for i in infos]
     return _dedupe_predictors(infos)
+
+
+def _prefer_default_topics(infos: list[ChannelInfo], topics: TopicMap) -> list[ChannelInfo]:
+    """One Autoware channel per role: the default topic if present, else the first by topic.
+
+    Roles given by ``--topic`` are left alone. Several prediction channels without one on the default topic
+    stay several predictors.
+    """
+    out = list(infos)
+    for role, default in autoware.DEFAULT_TOPICS.items():
+        if topics.topics_for(role):
+            continue
+        idx = [k for k, i in enumerate(out) if i.role is role and i.convention == autoware.CONVENTION]
+        if len(idx) < 2:
+            continue
+        chosen = [k for k in idx if out[k].topic == default]
+        if not chosen and role is Role.PREDICTIONS:
+            continue
+        keep = chosen[0] if chosen else min(idx, key=lambda k: out[k].topic)
+        why = "the default topic" if chosen else "no channel is on the default topic " + default + "; the first by name"
+        for k in idx:
+            if k != keep:
+                out[k] = replace(
+                    out[k], role=Role.IGNORED,
+                    reason=f"another {role.value} channel, {out[keep].topic}, is used ({why}); "
+                    f"choose with --topic {role.value}={out[k].topic}",
+                )
+    return out
 
 
 def _apply_overrides(info: ChannelInfo, topics: TopicMap) -> ChannelInfo:
@@ -143,6 +182,11 @@ def _apply_overrides(info: ChannelInfo, topics: TopicMap) -> ChannelInfo:
     if forced is not None:
         if info.role is Role.IGNORED and info.convention == "":
             return replace(info, reason=f"--topic {forced.value}={info.topic} given, but {info.reason}")
+        if info.convention == autoware.CONVENTION and info.role is not forced:
+            return replace(
+                info, role=Role.IGNORED,
+                reason=f"--topic {forced.value}={info.topic} given, but its schema {info.schema_name} holds {info.role.value}",
+            )
         return replace(info, role=forced, reason=f"set by --topic {forced.value}={info.topic}")
     if info.role is not Role.IGNORED and topics.topics_for(info.role):
         chosen = ", ".join(topics.topics_for(info.role))

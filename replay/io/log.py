@@ -1,8 +1,17 @@
 """Read a log into core types: small channels into memory, prediction channels streamed in batches.
 
-Small channels (map, tracks, scenario tags) are read first, in one pass. The bulk (predictions) is read in a
-second pass that yields :class:`PredictionBatch` of at most ``batch_messages`` messages per predictor, so
-memory is bounded by the batch and not by the log.
+Small channels (map, tracks, the ego, scenario tags) are read first, in one pass. The bulk (predictions) is
+read in a second pass that yields :class:`PredictionBatch` of at most ``batch_messages`` messages per
+predictor, so memory is bounded by the batch and not by the log.
+
+Both input conventions are read here: native ``uqreplay.*`` JSON (:mod:`replay.io.native`) and ROS 2
+Autoware (:mod:`replay.io.autoware`). A prediction channel whose messages change configuration (number of
+steps T, step, first step) yields one predictor key per configuration: the first configuration keeps the
+channel's predictor name, later ones get ``[T=..,step=..s]`` appended, and a warning says so.
+
+The map: a native LaneMap message, else the Autoware binary lanelet2 map (``LaneletMapBin.data``) through
+:func:`replay.io.lanelet.lane_map_from_bin`, else ``--map FILE.osm``. A binary map that fails to load
+without ``--map`` gives a warning, and the run goes on without a map.
 """
 
 from __future__ import annotations
@@ -11,12 +20,17 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from replay.config import ReadConfig, Role, TimeSource
-from replay.errors import LogFormatError, MissingChannelError
-from replay.io import native
+from replay.errors import InputError, LogFormatError, MissingChannelError
+from replay.io import autoware, native
 from replay.io.channels import ChannelInfo, channels_with, scan_channels
 from replay.io.mcap_source import ReadReport, iter_messages
 from replay.model import LaneMap, PredictionBatch, PredictorId, ScenarioTags, Tracks
+
+TRACK_SCHEMAS = f"{native.SCHEMA_TRACKS} or autoware_perception_msgs/msg/TrackedObjects"
+PREDICTION_SCHEMAS = f"{native.SCHEMA_PREDICTIONS} or autoware_perception_msgs/msg/PredictedObjects"
 
 
 @dataclass
@@ -43,6 +57,21 @@ def _found(channels: list[ChannelInfo]) -> str:
     return "channels found: " + ", ".join(f"{c.topic} ({c.schema_name or 'no schema'})" for c in channels)
 
 
+class _Decoders:
+    """One Autoware decoder per channel, built from its schema on first use."""
+
+    def __init__(self) -> None:
+        self._by_channel: dict[int, autoware.ChannelDecoder] = {}
+
+    def get(self, schema, channel) -> autoware.ChannelDecoder:
+        dec = self._by_channel.get(channel.id)
+        if dec is None:
+            if schema is None:
+                raise LogFormatError(f"topic {channel.topic}: the channel has no schema; uqreplay decodes ROS 2 messages from the schema in the file")
+            dec = self._by_channel[channel.id] = autoware.decoder_for(channel.topic, schema)
+        return dec
+
+
 def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> LogContents:
     """Read the channel list and the small channels of ``path``.
 
@@ -55,35 +84,54 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
     tracks_ch = channels_with(channels, Role.TRACKS)
     if not tracks_ch:
         raise MissingChannelError(
-            f"{path}: no track channel ({native.SCHEMA_TRACKS}); {_found(channels)}; "
-            "name one with --topic tracks=NAME"
+            f"{path}: no track channel ({TRACK_SCHEMAS}); {_found(channels)}; name one with --topic tracks=NAME"
         )
     if require_predictions and not channels_with(channels, Role.PREDICTIONS):
         raise MissingChannelError(
-            f"{path}: no prediction channel ({native.SCHEMA_PREDICTIONS}); {_found(channels)}; "
+            f"{path}: no prediction channel ({PREDICTION_SCHEMAS}); {_found(channels)}; "
             "name one with --topic predictions=NAME"
         )
-    small = {c.topic: c for c in channels if c.role in (Role.MAP, Role.TRACKS, Role.SCENARIO)}
+    present = {c.topic for c in channels}
+    for role, topic in cfg.topics.overrides:
+        if topic not in present:
+            report.warn(f"{path}: --topic {role.value}={topic}: the log has no channel {topic}; {_found(channels)}")
+    small = {c.topic: c for c in channels if c.role in (Role.MAP, Role.TRACKS, Role.SCENARIO, Role.EGO)}
     use_log_time = cfg.time_source is TimeSource.LOG
     acc = native.TracksAccumulator(use_log_time=use_log_time)
+    aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
+    decoders = _Decoders()
     map_msgs: list[native.RawMessage] = []
+    aw_map: tuple[str, bytes] | None = None
     tag_msgs: list[native.RawMessage] = []
-    for _, ch, msg in iter_messages(path, list(small), report):
+    for schema, ch, msg in iter_messages(path, list(small), report):
+        info = small[ch.topic]
+        if info.convention == autoware.CONVENTION:
+            dec = decoders.get(schema, ch)
+            if dec.kind == autoware.KIND_TRACKED:
+                aw_tracks.add_objects(dec.objects(msg.data, msg.log_time), dec.labels, msg.log_time)
+            elif dec.kind == autoware.KIND_ODOMETRY:
+                aw_tracks.add_ego(dec.odometry(msg.data, msg.log_time), msg.log_time)
+            elif dec.kind == autoware.KIND_MAP:
+                aw_map = (ch.topic, dec.map_bytes(msg.data, msg.log_time)[1])
+            continue
         raw = native.RawMessage(ch.topic, msg.log_time, msg.data)
-        role = small[ch.topic].role
+        role = info.role
         if role is Role.TRACKS:
             acc.add(raw)
         elif role is Role.MAP:
             map_msgs.append(raw)
-        else:
+        elif role is Role.SCENARIO:
             tag_msgs.append(raw)
-    lane_map = native.decode_lane_map(map_msgs[-1]) if map_msgs else None
-    tracks = acc.build()
+    lane_map = _load_map(path, map_msgs, aw_map, cfg, report)
+    tracks = _merge_tracks(acc.build(), aw_tracks.build() if aw_tracks.num_rows else None)
     if tracks.t_ns.size == 0:
         raise MissingChannelError(
             f"{path}: track channel {tracks_ch[0].topic} has no readable messages; "
             "check the recording or name another with --topic tracks=NAME"
         )
+    odd = sorted(f for f in aw_tracks.frames if f not in ("map", ""))
+    if odd:
+        report.warn(f"{path}: tracks or ego are stamped in frame(s) {', '.join(odd)}, not 'map'; positions are used as given")
     return LogContents(
         path=path,
         channels=channels,
@@ -95,36 +143,122 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
     )
 
 
+def _load_map(
+    path: Path, map_msgs: list[native.RawMessage], aw_map: tuple[str, bytes] | None, cfg: ReadConfig, report: ReadReport
+) -> LaneMap | None:
+    """The log's map (native, else the lanelet2 binary), else ``--map FILE.osm``; None without either."""
+    if map_msgs:
+        return native.decode_lane_map(map_msgs[-1])
+    failure = ""
+    if aw_map is not None:
+        topic, data = aw_map
+        try:
+            from replay.io.lanelet import lane_map_from_bin
+        except ImportError as exc:
+            failure = f"lanelet2 map support is not available ({exc})"
+        else:
+            try:
+                return lane_map_from_bin(data)
+            except Exception as exc:  # noqa: BLE001 - any failure of the binary map falls back to --map or no map
+                failure = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    if cfg.map_file is not None:
+        try:
+            from replay.io.lanelet import lane_map_from_osm
+        except ImportError as exc:
+            raise InputError(f"--map {cfg.map_file}: lanelet2 map support is not available ({exc})") from None
+        return lane_map_from_osm(cfg.map_file)
+    if failure:
+        report.warn(
+            f"{path}: the map on topic {aw_map[0]} was not loaded ({failure}); going on without a map; "
+            "give the map with --map FILE.osm"
+        )
+    return None
+
+
+def _merge_tracks(a: Tracks, b: Tracks | None) -> Tracks:
+    """Tracks of both conventions in one :class:`Tracks` (native and Autoware channels in the same log)."""
+    if b is None or b.t_ns.size == 0:
+        return a
+    if a.t_ns.size == 0:
+        return b
+
+    def rows(tr: Tracks) -> tuple[np.ndarray, ...]:
+        ai = tr.agent_index
+        return tr.agent_ids[ai], tr.t_ns, tr.xy_m, tr.heading_rad, tr.velocity_m_per_s, tr.size_m[ai], tr.category[ai]
+
+    ra, rb = rows(a), rows(b)
+    cols = [np.concatenate([x.astype(str) if x.dtype.kind == "U" else x, y.astype(str) if y.dtype.kind == "U" else y]) for x, y in zip(ra, rb)]
+    ego = frozenset(a.agent_ids[a.is_ego]) | frozenset(b.agent_ids[b.is_ego])
+    return Tracks.from_rows(*cols, ego_ids=frozenset(str(e) for e in ego))
+
+
+def _config_key(base: str, config: tuple) -> str:
+    t_steps, step_s, first_step = config
+    extra = f",first_step={first_step}" if first_step != 1 else ""
+    return f"{base}[T={t_steps},step={step_s:g}s{extra}]"
+
+
 def iter_prediction_batches(
     contents: LogContents, cfg: ReadConfig, report: ReadReport | None = None
 ) -> Iterator[tuple[ChannelInfo, PredictionBatch]]:
     """Stream every prediction channel in one pass, yielding per-predictor batches.
 
-    A batch holds at most ``cfg.batch_messages`` messages of one channel.
+    A batch holds at most ``cfg.batch_messages`` messages of one channel and one configuration (T, step_s,
+    first_step); ``batch.predictor.key`` is the predictor key (see the module docstring).
     """
     pred = {c.topic: c for c in contents.prediction_channels}
     report = report or ReadReport(contents.path)
     use_log_time = cfg.time_source is TimeSource.LOG
-    buffers: dict[str, list[native.DecodedPredictions]] = {t: [] for t in pred}
+    decoders = _Decoders()
+    buffers: dict[tuple[str, tuple], list[native.DecodedPredictions]] = {}
+    keys: dict[tuple[str, tuple], str] = {}
+    first_config: dict[str, tuple] = {}
 
-    def flush(topic: str) -> PredictionBatch:
-        batch = native.stack_predictions(buffers[topic], topic)
-        buffers[topic] = []
+    def flush(bk: tuple[str, tuple]) -> PredictionBatch:
+        batch = native.stack_predictions(buffers[bk], bk[0])
+        buffers[bk] = []
         return batch
 
-    for _, ch, msg in iter_messages(contents.path, list(pred), report, log_time_order=False):
+    def key_of(topic: str, config: tuple, log_time_ns: int) -> str:
+        bk = (topic, config)
+        if bk not in keys:
+            base = pred[topic].predictor
+            if topic not in first_config:
+                first_config[topic] = config
+                keys[bk] = base
+            else:
+                keys[bk] = _config_key(base, config)
+                report.warn(
+                    f"topic {topic} at log time {log_time_ns}: predictions with T={config[0]}, step={config[1]:g} s "
+                    f"after T={first_config[topic][0]}, step={first_config[topic][1]:g} s earlier; they are "
+                    f"calibrated separately as predictor {keys[bk]}"
+                )
+        return keys[bk]
+
+    for schema, ch, msg in iter_messages(contents.path, list(pred), report, log_time_order=False):
         info = pred[ch.topic]
-        raw = native.RawMessage(ch.topic, msg.log_time, msg.data)
-        decoded = native.decode_prediction_message(raw, use_log_time, fallback=PredictorId.parse(info.predictor))
-        decoded.predictor = PredictorId.parse(info.predictor)
-        if not decoded.ids:
-            continue
-        buffers[ch.topic].append(decoded)
-        if len(buffers[ch.topic]) >= cfg.batch_messages:
-            yield info, flush(ch.topic)
-    for topic, buf in buffers.items():
+        if info.convention == autoware.CONVENTION:
+            dec = decoders.get(schema, ch)
+            cols = dec.objects(msg.data, msg.log_time)
+            parts = [
+                ((c.num_steps, c.step_s, c.first_step), d)
+                for c, d in autoware.predictions_from_columns(cols, PredictorId.parse(info.predictor), msg.log_time, use_log_time, ch.topic)
+            ]
+        else:
+            raw = native.RawMessage(ch.topic, msg.log_time, msg.data)
+            decoded = native.decode_prediction_message(raw, use_log_time, fallback=PredictorId.parse(info.predictor))
+            if not decoded.ids:
+                continue
+            parts = [((int(decoded.xy_m.shape[1]), decoded.step_s, decoded.first_step), decoded)]
+        for config, decoded in parts:
+            decoded.predictor = PredictorId.parse(key_of(ch.topic, config, msg.log_time))
+            bk = (ch.topic, config)
+            buffers.setdefault(bk, []).append(decoded)
+            if len(buffers[bk]) >= cfg.batch_messages:
+                yield info, flush(bk)
+    for bk, buf in buffers.items():
         if buf:
-            yield pred[topic], flush(topic)
+            yield pred[bk[0]], flush(bk)
 
 
 def require_nonempty(channel: ChannelInfo, n_instances: int) -> None:
