@@ -222,7 +222,12 @@ def schemas_cmd(out_dir: Path | None) -> None:
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed; the output is deterministic for it.")
 @click.option("--duration-s", type=click.FloatRange(min=10.0), default=None, help="Length of the drive in seconds.")
 @click.option("--num-agents", type=click.IntRange(min=1), default=None, help="Agents alive at once (approximately).")
-def simulate_cmd(out: Path, seed: int, duration_s: float | None, num_agents: int | None) -> None:
+@click.option("--predictor-seed", type=int, default=None,
+              help="Seed of the predictors' noise alone: the same drive with identically distributed predictions (an A/A copy).")
+@click.option("--degrade-noise-m", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+              help="Add Gaussian noise of this standard deviation (m) to every predicted point (a deliberately worse copy).")
+def simulate_cmd(out: Path, seed: int, duration_s: float | None, num_agents: int | None, predictor_seed: int | None,
+                 degrade_noise_m: float) -> None:
     """Write a synthetic native-format drive: a road network with all four scenario kinds, tags, and two
     deliberately imperfect predictor releases on /prediction/v1 and /prediction/v2."""
     import dataclasses
@@ -231,7 +236,10 @@ def simulate_cmd(out: Path, seed: int, duration_s: float | None, num_agents: int
     from replay.simulate import SimConfig, simulate
 
     cfg = SimConfig(seed=seed)
-    changes = {k: v for k, v in {"duration_s": duration_s, "num_agents": num_agents}.items() if v is not None}
+    changes = {k: v for k, v in {"duration_s": duration_s, "num_agents": num_agents, "predictor_seed": predictor_seed}.items()
+               if v is not None}
+    if degrade_noise_m:
+        changes["degrade_noise_m"] = degrade_noise_m
     cfg = dataclasses.replace(cfg, **changes)
     drive = simulate(cfg)
     counts = write_native_log(out, drive)
@@ -289,16 +297,23 @@ def predict_cmd(log: Path, out: Path, model: str, modes: int, horizon_s: float, 
 @click.option("--boot-seed", type=int, default=0, show_default=True, help="Seed of the bootstrap.")
 @click.option("--confidence", type=click.FloatRange(0.5, 1.0, min_open=True, max_open=True), default=0.95, show_default=True,
               help="Confidence level of the intervals on the differences.")
+@click.option("--cal-resamples", type=click.IntRange(min=50), default=400, show_default=True,
+              help="Resamples for box area and critical times (a weighted recalibration each; at most --resamples).")
+@click.option("--multiplicity", type=click.Choice(["simultaneous", "per-comparison"]), default="simultaneous", show_default=True,
+              help="simultaneous: --confidence holds for all verdicts together (family-wise); per-comparison: for each one.")
 @click.option("--fail-on", type=click.Choice(["never", "worse", "any-change"]), default="never", show_default=True,
-              help="Exit with status 3 when a verdict is worse (or, with any-change, when anything changed).")
+              help="Exit with status 3 when a verdict is worse or fail (or, with any-change, when anything changed).")
 @click.option("--html/--no-html", "write_html", default=True, show_default=True, help="Write the HTML report (needs the report extra).")
 @click.option("--rrd/--no-rrd", "write_rrd", default=True, show_default=True, help="Write the side-by-side Rerun recording.")
 @_read_options
 @_calibration_options
-def audit_cmd(logs, baseline, candidate, baseline_logs, candidate_logs, out_dir, resamples, boot_seed, confidence, fail_on,
-              write_html, write_rrd, **opts) -> None:
+def audit_cmd(logs, baseline, candidate, baseline_logs, candidate_logs, out_dir, resamples, boot_seed, confidence,
+              cal_resamples, multiplicity, fail_on, write_html, write_rrd, **opts) -> None:
     """Compare two predictor releases on the same drives: paired bootstrap intervals and a verdict per metric,
-    scenario and alpha; writes audit.json, audit.md and audit.html."""
+    scenario and alpha; writes audit.json, audit.md, audit.html and audit.rrd.
+
+    Exit status: 3 when --fail-on trips (worse: any verdict worse or fail; any-change: any better, worse or
+    fail), 0 otherwise; 1 a data error, 2 a usage error."""
     from replay.audit import AuditOptions, run_audit
 
     read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
@@ -306,8 +321,8 @@ def audit_cmd(logs, baseline, candidate, baseline_logs, candidate_logs, out_dir,
     code = run_audit(AuditOptions(
         logs=tuple(logs), baseline=baseline, candidate=candidate, baseline_logs=tuple(baseline_logs),
         candidate_logs=tuple(candidate_logs), out_dir=out_dir, read=read_cfg, calibration=cal_cfg, risk=risk_cfg,
-        resamples=resamples, boot_seed=boot_seed, confidence=confidence, fail_on=fail_on, write_html=write_html,
-        write_rrd=write_rrd,
+        resamples=resamples, cal_resamples=cal_resamples, boot_seed=boot_seed, confidence=confidence,
+        multiplicity=multiplicity, fail_on=fail_on, write_html=write_html, write_rrd=write_rrd,
     ))
     if code:
         raise click.exceptions.Exit(code)
@@ -325,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        cli.main(args=args, prog_name="uqreplay", standalone_mode=False)
+        # Non-standalone click returns (not raises) the code of a command that raised click Exit (audit --fail-on).
+        rv = cli.main(args=args, prog_name="uqreplay", standalone_mode=False)
     except click.exceptions.Exit as exc:
         return exc.exit_code
     except click.ClickException as exc:
@@ -347,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         click.echo(f"uqreplay: internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)", err=True)
         return 1
-    return 0
+    return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 
 if __name__ == "__main__":

@@ -80,6 +80,12 @@ class SimConfig:
         prediction_latency_s: log time of a prediction message minus its t0.
         traffic: spawn weights, route choices, car-following.
         releases: the predictor releases and their error processes.
+        predictor_seed: None (default): the predictors' draws are a function of ``seed`` alone. Otherwise
+            they also depend on it, while the drive (map, traffic, tags) does not: the same drive with
+            identically distributed predictors and other noise (an A/A copy for ``uqreplay audit``).
+        degrade_noise_m: standard deviation of isotropic Gaussian noise added to every predicted point of
+            every release (independent per point, from its own stream), to make a deliberately worse copy.
+            0 (default) adds nothing and draws nothing.
     """
 
     seed: int = 0
@@ -98,6 +104,8 @@ class SimConfig:
     prediction_latency_s: float = 0.0
     traffic: TrafficParams = field(default_factory=TrafficParams)
     releases: tuple[ReleaseParams, ...] = DEFAULT_RELEASES
+    predictor_seed: int | None = None
+    degrade_noise_m: float = 0.0
 
     def __post_init__(self) -> None:
         def ratio(name: str, a: float, b: float) -> int:
@@ -117,6 +125,8 @@ class SimConfig:
             raise ConfigError(f"SimConfig.num_modes: must be >= 1, got {self.num_modes}")
         if not self.releases:
             raise ConfigError("SimConfig.releases: at least one release is needed")
+        if not self.degrade_noise_m >= 0:
+            raise ConfigError(f"SimConfig.degrade_noise_m: must be >= 0, got {self.degrade_noise_m}")
         ratio("track_rate_hz / prediction_rate_hz", self.track_rate_hz, self.prediction_rate_hz)
         ratio("step_s * track_rate_hz", self.step_s * self.track_rate_hz, 1.0)
         ratio("horizon_s / step_s", self.horizon_s, self.step_s)
@@ -453,7 +463,8 @@ def _predict(
     accel, beta = np.zeros(b_total), np.zeros(b_total)
     bounds = np.flatnonzero(np.diff(frame)) + 1
     for block in np.split(np.arange(b_total), bounds):
-        rng = np.random.default_rng([cfg.seed, pr.STREAM_BASE + r, int(frame[block[0]])])
+        stream = [cfg.seed, pr.STREAM_BASE + r, int(frame[block[0]])]
+        rng = np.random.default_rng(stream if cfg.predictor_seed is None else [*stream, int(cfg.predictor_seed)])
         u = rng.random((block.shape[0], n_u))
         z = rng.standard_normal((block.shape[0], n_z))
         for i, b in enumerate(block):
@@ -477,6 +488,11 @@ def _predict(
         {**cols, "accel": accel, "beta": beta},
         cfg.step_s,
     )
+    if cfg.degrade_noise_m > 0:
+        # Its own stream (seed, release, first frame of the chunk, tag), so the undegraded draws are unchanged.
+        noise_rng = np.random.default_rng([cfg.seed, pr.STREAM_BASE + r, int(frame[0]), 0xDE6]
+                                          + ([] if cfg.predictor_seed is None else [int(cfg.predictor_seed)]))
+        xy = xy + noise_rng.normal(0.0, cfg.degrade_noise_m, size=xy.shape)
     order = np.argsort(-cols["prob"], axis=1, kind="stable")
     xy = np.take_along_axis(xy, order[:, :, None, None], axis=1)
     xy = np.round(xy / pr.XY_RESOLUTION_M) * pr.XY_RESOLUTION_M

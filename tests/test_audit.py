@@ -1,0 +1,142 @@
+"""``uqreplay audit`` end to end: the demo's designed differences, A/A audits, the --fail-on gate, outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+from replay.cli import main
+from replay.io.native_writer import write_native_log
+from replay.io.schemas import schema_json
+from replay.simulate import SimConfig, simulate
+
+QUICK = ["--resamples", "400", "--cal-resamples", "100", "--no-html"]
+RERUN = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "rerun"
+
+
+def _verdicts(doc: dict) -> dict[tuple, str]:
+    return {(c["metric"], c["scenario"], c["alpha"]): c["verdict"] for c in doc["comparisons"]}
+
+
+@pytest.fixture(scope="module")
+def demo_audit(demo_log: Path, tmp_path_factory) -> tuple[int, Path]:
+    out = tmp_path_factory.mktemp("audit")
+    rc = main(["audit", "--baseline", "simnet@v1", "--candidate", "simnet@v2", str(demo_log), "--out-dir", str(out),
+               "--fail-on", "worse", *QUICK])
+    return rc, out
+
+
+def test_demo_recovers_designed_differences(demo_audit):
+    rc, out = demo_audit
+    doc = json.loads((out / "audit.json").read_text())
+    jsonschema.validate(doc, schema_json("uqreplay.Audit"))
+    v = _verdicts(doc)
+    for metric in ("min_ade_m", "min_fde_m", "miss_rate"):
+        assert v[(metric, "intersection", None)] == "better"  # v2 designed better at intersections
+        assert v[(metric, "roundabout", None)] == "worse"  # and worse in roundabouts
+        assert v[(metric, "normal_driving", None)] == "no_change"  # shared error processes
+        assert v[(metric, "lane_change", None)] == "no_change"
+    fde = next(c for c in doc["comparisons"] if c["metric"] == "min_fde_m" and c["scenario"] == "intersection")
+    assert fde["diff"] == pytest.approx(-7.7, abs=0.1) and fde["ci"][1] < 0
+    assert not any(c["verdict"] == "fail" for c in doc["comparisons"])  # the copula's coverage is valid for both
+    assert doc["unit"] == "agent" and doc["n_units"] == 167 and doc["summary"]["verdict"] == "mixed"
+    assert rc == 3  # --fail-on worse: roundabouts got worse
+
+
+def test_demo_outputs(demo_audit):
+    _, out = demo_audit
+    md = (out / "audit.md").read_text()
+    assert "| intersection | – |" in md and "**WORSE**" in md
+    doc = json.loads((out / "audit.json").read_text())
+    rel = doc["releases"]["simnet@v2"]["reliability"]["roundabout"]["0.1"]["s"]
+    assert len(rel["half_width_m"]) == doc["releases"]["simnet@v2"]["horizon_steps"] == 80
+    if RERUN.exists():
+        res = subprocess.run([str(RERUN), "rrd", "verify", str(out / "audit.rrd")], capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0 and "1 file verified" in (res.stdout + res.stderr)
+
+
+def test_release_against_itself_changes_nothing(demo_log, tmp_path):
+    rc = main(["audit", "--baseline", "simnet@v1", "--candidate", "simnet@v1", str(demo_log), "--out-dir", str(tmp_path),
+               "--fail-on", "any-change", "--no-rrd", *QUICK])
+    doc = json.loads((tmp_path / "audit.json").read_text())
+    assert rc == 0
+    assert set(doc["releases"]) == {"simnet@v1 (baseline)", "simnet@v1 (candidate)"}
+    decided = [c for c in doc["comparisons"] if c["verdict"] != "insufficient_data"]
+    assert len(decided) >= 30 and all(c["verdict"] == "no_change" and c["diff"] == 0 for c in decided)
+
+
+@pytest.fixture(scope="module")
+def short_drives(tmp_path_factory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("drives")
+    paths = {"base": d / "base.mcap", "copy": d / "copy.mcap", "degraded": d / "degraded.mcap", "other": d / "other.mcap"}
+    write_native_log(paths["base"], simulate(SimConfig(seed=3, duration_s=90.0)))
+    write_native_log(paths["copy"], simulate(SimConfig(seed=3, duration_s=90.0, predictor_seed=1)))
+    write_native_log(paths["degraded"], simulate(SimConfig(seed=3, duration_s=90.0, degrade_noise_m=1.0)))
+    write_native_log(paths["other"], simulate(SimConfig(seed=4, duration_s=90.0)))
+    return paths
+
+
+def _paired(base: Path, cand: Path, out: Path, *extra: str) -> int:
+    return main(["audit", "--baseline-logs", str(base), "--candidate-logs", str(cand), "--baseline", "simnet@v1",
+                 "--candidate", "simnet@v1", "--out-dir", str(out), "--fail-on", "worse", "--no-rrd", *QUICK, *extra])
+
+
+def test_gate_trips_on_a_degraded_candidate(short_drives, tmp_path):
+    assert _paired(short_drives["base"], short_drives["degraded"], tmp_path) == 3
+    doc = json.loads((tmp_path / "audit.json").read_text())
+    v = _verdicts(doc)
+    assert v[("min_ade_m", "all", None)] == "worse" and v[("min_fde_m", "all", None)] == "worse"
+
+
+def test_gate_passes_an_aa_copy_with_other_predictor_noise(short_drives, tmp_path):
+    assert _paired(short_drives["base"], short_drives["copy"], tmp_path) == 0
+    doc = json.loads((tmp_path / "audit.json").read_text())
+    assert doc["summary"]["worse"] == doc["summary"]["better"] == doc["summary"]["fail"] == 0
+
+
+def test_logs_of_different_drives_are_refused(short_drives, tmp_path, capsys):
+    assert _paired(short_drives["base"], short_drives["other"], tmp_path) == 1
+    err = capsys.readouterr().err
+    assert "not the same drive" in err and "other.mcap" in err and "Traceback" not in err
+
+
+def test_usage_errors(demo_log, tmp_path, capsys):
+    assert main(["audit", str(demo_log), "--baseline", "simnet@v1", "--out-dir", str(tmp_path), "--no-html"]) == 2
+    assert "both --baseline and --candidate" in capsys.readouterr().err
+    assert main(["audit", str(demo_log), "--baseline", "simnet@v1", "--candidate", "simnet@v9", "--out-dir", str(tmp_path), "--no-html"]) == 1
+    assert "no predictor 'simnet@v9'" in capsys.readouterr().err
+
+
+def test_simulator_predictor_seed_keeps_the_drive(short_drives):
+    a = simulate(SimConfig(seed=3, duration_s=20.0))
+    b = simulate(SimConfig(seed=3, duration_s=20.0, predictor_seed=1))
+    assert (a.tracks.xy_m == b.tracks.xy_m).all()
+    pa, pb = next(a.iter_predictions()), next(b.iter_predictions())
+    assert (pa.t0_ns == pb.t0_ns).all() and not (pa.xy_m == pb.xy_m).all()
+
+
+@pytest.mark.slow
+def test_aa_false_difference_rate_over_seeds(tmp_path):
+    """A/A copies (same drive, other predictor noise) over 8 drives: false differences near the nominal level."""
+    from replay.audit import AuditOptions, _labels, compare_releases, load_audit_inputs
+
+    per, fam = [], []
+    for seed in range(200, 208):
+        a, b = tmp_path / f"a{seed}.mcap", tmp_path / f"b{seed}.mcap"
+        write_native_log(a, simulate(SimConfig(seed=seed, duration_s=90.0)))
+        write_native_log(b, simulate(SimConfig(seed=seed, duration_s=90.0, predictor_seed=1)))
+        for mode, acc in (("per-comparison", per), ("simultaneous", fam)):
+            opts = AuditOptions(baseline_logs=(a,), candidate_logs=(b,), baseline="simnet@v1", candidate="simnet@v1",
+                                resamples=1000, cal_resamples=200, boot_seed=seed, multiplicity=mode)
+            loaded = load_audit_inputs(opts, tmp_path)
+            doc = compare_releases(*_labels("simnet@v1", "simnet@v1"), loaded.step_s, loaded.paired, opts).result
+            decided = [c for c in doc["comparisons"] if c["verdict"] != "insufficient_data"]
+            acc.append((sum(c["verdict"] != "no_change" for c in decided), len(decided)))
+    rate = sum(f for f, _ in per) / sum(n for _, n in per)
+    familywise = sum(f > 0 for f, _ in fam) / len(fam)
+    assert rate < 0.10  # nominal 0.05 per comparison
+    assert familywise <= 0.25  # nominal 0.05 per audit; 8 audits

@@ -1,0 +1,192 @@
+"""Hand-checkable tests of the audit's bootstrap: weights, ratio means, intervals, weighted copula, verdicts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from replay.audit_stats import (
+    Multiplicity,
+    Verdict,
+    coverage_shortfall,
+    critical_time_from_radii,
+    prepare_copula,
+    ratio_means,
+    stratified_unit_weights,
+    symmetric_intervals,
+    unit_sums,
+    verdict,
+    weighted_copula_radii,
+)
+from replay.conformal import Method, calibrate
+
+
+def _paired_ci(x_a, x_b, unit, resamples=2000, seed=0, mode=Multiplicity.PER_COMPARISON):
+    """CI on mean(x_b) - mean(x_a) by the audit's unit bootstrap (one stratum)."""
+    n_units = int(unit.max()) + 1
+    w = stratified_unit_weights(np.zeros(n_units, np.int64), resamples, np.random.default_rng(seed))
+    counts = unit_sums(unit, n_units, np.ones((unit.size, 1)))
+    sa, sb = unit_sums(unit, n_units, x_a[:, None]), unit_sums(unit, n_units, x_b[:, None])
+    ones = np.ones((1, n_units))
+    d = ratio_means(ones, sb, counts)[0] - ratio_means(ones, sa, counts)[0]
+    ds = ratio_means(w, sb, counts) - ratio_means(w, sa, counts)
+    return symmetric_intervals(d, ds, 0.95, mode)
+
+
+def test_weights_are_counts_within_strata():
+    strata = np.array([0, 0, 0, 1, 1, 2])
+    w = stratified_unit_weights(strata, 500, np.random.default_rng(3))
+    assert w.shape == (500, 6)
+    assert np.all(w[:, :3].sum(axis=1) == 3) and np.all(w[:, 3:5].sum(axis=1) == 2) and np.all(w[:, 5] == 1)
+    assert np.all(w == np.round(w)) and w.min() >= 0
+    # each unit of a stratum of 3 is drawn 1 time per resample on average
+    assert abs(w[:, 0].mean() - 1.0) < 0.1
+
+
+def test_seeded_determinism():
+    strata = np.array([0, 1, 1, 2, 2, 2])
+    a = stratified_unit_weights(strata, 50, np.random.default_rng(11))
+    b = stratified_unit_weights(strata, 50, np.random.default_rng(11))
+    c = stratified_unit_weights(strata, 50, np.random.default_rng(12))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_known_difference_of_means_recovered():
+    rng = np.random.default_rng(0)
+    unit = np.repeat(np.arange(200), 5)
+    x_a = rng.normal(1.0, 1.0, unit.size)
+    x_b = x_a + 0.5 + rng.normal(0, 0.2, unit.size)
+    iv = _paired_ci(x_a, x_b, unit)
+    assert iv.lo[0] < 0.5 < iv.hi[0]
+    assert abs(iv.diff[0] - 0.5) < 0.05
+    assert verdict(iv.lo[0], iv.hi[0], lower_is_better=True) is Verdict.WORSE
+
+
+def test_ci_width_shrinks_like_one_over_sqrt_n():
+    rng = np.random.default_rng(1)
+    widths = []
+    for n_units in (50, 200, 800):
+        unit = np.repeat(np.arange(n_units), 4)
+        x_a = rng.normal(0, 1, unit.size)
+        x_b = rng.normal(0, 1, unit.size)
+        iv = _paired_ci(x_a, x_b, unit)
+        widths.append(iv.hi[0] - iv.lo[0])
+        # the normal-theory width of a mean of n_units independent unit differences
+        unit_diff = (x_b - x_a).reshape(n_units, 4).mean(axis=1)
+        assert widths[-1] == pytest.approx(2 * 1.96 * unit_diff.std() / np.sqrt(n_units), rel=0.1)
+    assert widths[0] > widths[1] > widths[2]
+    assert widths[0] / widths[2] == pytest.approx(4.0, rel=0.35)
+
+
+def test_paired_narrower_than_unpaired():
+    """Shared per-unit effects cancel in the paired difference; resampling the releases apart keeps them."""
+    rng = np.random.default_rng(2)
+    unit = np.repeat(np.arange(100), 6)
+    shared = rng.normal(0, 3.0, 100)[unit]  # a hard agent is hard for both releases
+    x_a = shared + rng.normal(0, 0.3, unit.size)
+    x_b = shared + 0.2 + rng.normal(0, 0.3, unit.size)
+    paired = _paired_ci(x_a, x_b, unit)
+    n_units = 100
+    counts = unit_sums(unit, n_units, np.ones((unit.size, 1)))
+    rng_w = np.random.default_rng(5)
+    w_a = stratified_unit_weights(np.zeros(n_units, np.int64), 2000, rng_w)
+    w_b = stratified_unit_weights(np.zeros(n_units, np.int64), 2000, rng_w)
+    ds = ratio_means(w_b, unit_sums(unit, n_units, x_b[:, None]), counts) - ratio_means(w_a, unit_sums(unit, n_units, x_a[:, None]), counts)
+    unpaired = symmetric_intervals(paired.diff, ds, 0.95, Multiplicity.PER_COMPARISON)
+    assert paired.lo[0] > 0  # detected
+    assert unpaired.lo[0] < 0  # lost in the agents' spread
+    assert (paired.hi[0] - paired.lo[0]) * 5 < unpaired.hi[0] - unpaired.lo[0]
+
+
+def test_cluster_bootstrap_is_wider_than_instance_bootstrap():
+    rng = np.random.default_rng(4)
+    unit = np.repeat(np.arange(60), 20)
+    x_a = np.zeros(unit.size)
+    x_b = rng.normal(0, 1, 60)[unit] + rng.normal(0, 0.1, unit.size)  # strongly clustered
+    by_unit = _paired_ci(x_a, x_b, unit)
+    by_instance = _paired_ci(x_a, x_b, np.arange(unit.size))
+    assert (by_unit.hi[0] - by_unit.lo[0]) > 3 * (by_instance.hi[0] - by_instance.lo[0])
+
+
+def test_simultaneous_intervals_are_wider_and_hold_familywise():
+    rng = np.random.default_rng(6)
+    ds = rng.normal(size=(4000, 20))
+    per = symmetric_intervals(np.zeros(20), ds, 0.95, Multiplicity.PER_COMPARISON)
+    sim = symmetric_intervals(np.zeros(20), ds, 0.95, Multiplicity.SIMULTANEOUS)
+    assert np.all(sim.hi > per.hi)
+    # independent comparisons: the adjusted level is Sidak's 0.95 ** (1 / 20)
+    assert sim.per_comparison_level == pytest.approx(0.95 ** (1 / 20), abs=0.002)
+    inside = np.all(np.abs(ds) <= sim.hi[None, :], axis=1)
+    assert inside.mean() == pytest.approx(0.95, abs=0.01)
+
+
+@pytest.mark.parametrize(
+    ("lo", "hi", "lower", "expected"),
+    [
+        (0.1, 0.2, True, Verdict.WORSE),
+        (-0.2, -0.1, True, Verdict.BETTER),
+        (0.1, 0.2, False, Verdict.BETTER),
+        (-0.2, 0.1, True, Verdict.NO_CHANGE),
+        (float("nan"), 0.1, True, Verdict.INSUFFICIENT_DATA),
+    ],
+    ids=["worse", "better", "longer-is-better", "straddles", "nan"],
+)
+def test_verdict_table(lo, hi, lower, expected):
+    assert verdict(lo, hi, lower) is expected
+
+
+def test_identical_releases_have_zero_width_intervals():
+    ds = np.zeros((300, 3))
+    iv = symmetric_intervals(np.zeros(3), ds, 0.95, Multiplicity.SIMULTANEOUS)
+    assert iv.lo.tolist() == [0.0, 0.0, 0.0] and iv.hi.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_many_infinite_resamples_give_an_unbounded_interval():
+    ds = np.where(np.arange(100)[:, None] < 10, np.inf, np.random.default_rng(0).normal(size=(100, 1)))
+    iv = symmetric_intervals(np.zeros(1), ds, 0.95, Multiplicity.PER_COMPARISON)
+    assert not iv.valid[0] and np.isnan(iv.hi[0])
+
+
+def test_coverage_shortfall_accounts_for_the_finite_sample_spread():
+    # n2 = 20 at alpha 0.1: a valid calibration lands at 0.8 quite often (Beta(19, 2) sd ~ 0.064)
+    fail, _ = coverage_shortfall(np.array([0.80]), np.array([0.0]), np.array([0.1]), np.array([20]), 0.95)
+    assert not fail[0]
+    fail, _ = coverage_shortfall(np.array([0.80]), np.array([0.0]), np.array([0.1]), np.array([5000]), 0.95)
+    assert fail[0]
+
+
+@pytest.mark.parametrize("shape", [(9, 4, 1, 1), (40, 30, 3, 4), (200, 150, 6, 20)], ids=["design-example-size", "small", "demo-like"])
+def test_weighted_copula_matches_calibrate(shape):
+    n1, n2, k, t = shape
+    rng = np.random.default_rng(n1)
+    e1, e2 = rng.normal(size=(n1, k, t, 2)), rng.normal(size=(n2, k, t, 2))
+    m1 = np.ones((n1, k), bool)
+    m2 = rng.random((n2, k)) < 0.8
+    m2[:, 0] = True
+    e2 = np.where(m2[:, :, None, None], e2, np.nan)
+    prep = prepare_copula(e1, m1, e2, m2)
+    alphas = (0.6, 0.2, 0.1, 0.05)
+    w1 = np.vstack([np.ones(n1), rng.integers(0, 3, n1)])
+    w2 = np.vstack([np.ones(n2), rng.integers(0, 3, n2)])
+    q = weighted_copula_radii(prep, w1, w2, alphas)
+    i1, i2 = np.repeat(np.arange(n1), w1[1].astype(int)), np.repeat(np.arange(n2), w2[1].astype(int))
+    for a_i, alpha in enumerate(alphas):
+        unit = calibrate(e1, m1, e2, m2, alpha, Method.COPULA)
+        assert np.array_equal(q[0, a_i, :, 0], unit.q_s_m) and np.array_equal(q[0, a_i, :, 1], unit.q_d_m)
+        rep = calibrate(e1[i1], m1[i1], e2[i2], m2[i2], alpha, Method.COPULA)  # weights = repeated data
+        assert np.array_equal(q[1, a_i, :, 0], rep.q_s_m) and np.array_equal(q[1, a_i, :, 1], rep.q_d_m)
+
+
+def test_weighted_copula_design_example():
+    """DESIGN.md's hand example: radii (5, 50) at alpha 0.6, (9, 90) at 0.4, infinite at 0.2."""
+    d1 = np.array([[i, 10.0 * i] for i in range(1, 10)])[:, None, None, :]
+    d2 = np.array([[2.5, 15], [4.5, 45], [8.5, 25], [1.5, 95]])[:, None, None, :]
+    prep = prepare_copula(d1, np.ones((9, 1), bool), d2, np.ones((4, 1), bool))
+    q = weighted_copula_radii(prep, np.ones((1, 9)), np.ones((1, 4)), (0.6, 0.4, 0.2))
+    assert q[0, 0, 0].tolist() == [5.0, 50.0] and q[0, 1, 0].tolist() == [9.0, 90.0] and np.isinf(q[0, 2]).all()
+
+
+def test_critical_time_from_radii():
+    q = np.array([[0.5, 1.0, 2.0, 3.0], [0.1, 0.1, 0.1, 0.1], [np.inf] * 4])
+    # c = e^2, r = 0.5: a step is unreliable once w > 2 (w = 2 gives exactly 0.5); inf is unreliable at once
+    assert critical_time_from_radii(q, np.exp(2.0), 0.5, 0.5).tolist() == [1.5, 2.0, 0.0]
