@@ -36,7 +36,7 @@ def _read_options(f):
     """Options shared by every command that reads a log."""
     opts = [
         click.option("--topic", "topics", multiple=True, metavar="ROLE=NAME",
-                     help="Use channel NAME for ROLE (map, tracks, predictions, scenario). Repeatable."),
+                     help="Use channel NAME for ROLE (map, tracks, ego, predictions, scenario). Repeatable."),
         click.option("--time-source", type=click.Choice([t.value for t in TimeSource]), default="stamp", show_default=True,
                      help="Align on each message's own stamp, or on MCAP log_time."),
         click.option("--max-gap-s", type=click.FloatRange(min=0.0, min_open=True), default=0.3, show_default=True,

@@ -63,8 +63,9 @@ class AlignmentResult:
     counts: dict[str, Counts]
     stores: dict[str, Path]
     metas: dict[str, StoreMeta]
-    scenario_source: str  # "tags" or "map"
+    scenario_source: str  # "tags" (instances no tag covers are classified from the map) or "map"
     warnings: list[str]
+    topics: dict[str, str] = field(default_factory=dict)  # predictor key -> the channel it was read from
 
 
 def align_batch(
@@ -113,9 +114,16 @@ def align_batch(
 def _classify(
     batch: PredictionBatch, tags: ScenarioTags, lane_map: LaneMap | None, scenario_map: ScenarioMap, fr: frenet.FrenetResult
 ) -> np.ndarray:
+    """Class of each instance: from the tags active at its t0, else (no tag active for it) from the map."""
     if len(tags):
-        cls, _ = classes_from_tags(tags, scenario_map, batch.agent_id, batch.t0_ns)
-        return cls
+        cls, tagged = classes_from_tags(tags, scenario_map, batch.agent_id, batch.t0_ns)
+        if tagged.all() or lane_map is None:
+            return cls
+        return np.where(tagged, cls, _classes_from_map(batch, lane_map, fr)).astype(cls.dtype)
+    return _classes_from_map(batch, lane_map, fr)
+
+
+def _classes_from_map(batch: PredictionBatch, lane_map: LaneMap | None, fr: frenet.FrenetResult) -> np.ndarray:
     best = np.argmax(np.where(batch.mode_mask, batch.mode_prob, -np.inf), axis=1)
     rows = np.arange(batch.num_instances)
     best_sd = fr.pred_sd_m[rows, best]  # (B, T, 2)
@@ -183,6 +191,7 @@ def run_alignment(
         metas={k: st.meta for k, st in stores.items()},
         scenario_source="tags" if len(contents.tags) else "map",
         warnings=warnings,
+        topics={k: t for t, ks in keys_of_topic.items() for k in ks},
     )
 
 

@@ -737,7 +737,7 @@ def write_annotated_mcap(
     input_path, out_path = Path(input_path), Path(out_path)
     check_mcap_file(input_path)
     alphas = _alphas(result, alpha)
-    topic_of = {c.predictor: c.topic for c in result.alignment.contents.prediction_channels}
+    topic_of = result.alignment.topics
     counts = {topic: 0 for topic, _ in NEW_CHANNELS}
     rep = AnnotateReport()
 
