@@ -50,6 +50,35 @@ def test_without_tags_classes_are_inferred_from_the_map(demo_log, tagged, tmp_pa
     assert agree > 0.7, agree
 
 
+def _copy_dropping_every_other_tag(src: Path, dst: Path, seconds: float = 90.0) -> Path:
+    with src.open("rb") as f:
+        msgs, t_first, n_tag = [], None, 0
+        for schema, ch, m in make_reader(f).iter_messages():
+            t_first = m.log_time if t_first is None else t_first
+            if m.log_time > t_first + seconds * 1e9:
+                continue
+            if ch.topic == "/scenario":
+                n_tag += 1
+                if n_tag % 2:
+                    continue
+            msgs.append((ch.topic, schema.name, m.log_time, m.data))
+    write_messages(dst, msgs)
+    return dst
+
+
+def test_instances_no_tag_covers_are_classified_from_the_map(demo_log, tagged, tmp_path):
+    from replay.scenarios import ScenarioMap, classes_from_tags
+
+    untagged = run_alignment(_copy_without(demo_log, tmp_path / "untagged.mcap", {"/scenario"}), ReadConfig(), work_dir=tmp_path / "u")
+    partial = run_alignment(_copy_dropping_every_other_tag(demo_log, tmp_path / "partial.mcap"), ReadConfig(), work_dir=tmp_path / "p")
+    got = load_instances(partial.stores["simnet@v1"])
+    from_map = load_instances(untagged.stores["simnet@v1"]).scenario
+    from_tags, covered = classes_from_tags(partial.contents.tags, ScenarioMap(), got.group, got.t0_ns)
+    assert 0.1 < covered.mean() < 0.9  # some instances lost their tag
+    np.testing.assert_array_equal(got.scenario[covered], from_tags[covered])
+    np.testing.assert_array_equal(got.scenario[~covered], from_map[~covered])
+
+
 def test_without_a_map_the_mode_path_is_the_reference(demo_log, tagged, tmp_path):
     path = _copy_without(demo_log, tmp_path / "nomap.mcap", {"/map"})
     res = run_alignment(path, ReadConfig(), work_dir=tmp_path)
