@@ -5,6 +5,8 @@ shared and noisy. Each measurement runs in its own subprocess so that its peak R
 
     python benchmarks/bench_pipeline.py                  # 100 MB and 500 MB simulated logs
     python benchmarks/bench_pipeline.py --sizes-mb 20    # a quick run
+    python benchmarks/bench_pipeline.py --kernels numpy  # only the pure-numpy path (default: numba and numpy)
+    python benchmarks/bench_pipeline.py --stages         # also the wall time per stage
 
 Logs are simulated once and cached in benchmarks/data/ (git-ignored).
 """
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
 import subprocess
 import sys
 import time
@@ -23,9 +25,26 @@ HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
 
 CHILD = r'''
-import json, resource, sys, time
+import functools, json, os, resource, sys, time
+from collections import defaultdict
 from pathlib import Path
 mode, path = sys.argv[1], Path(sys.argv[2])
+stages = defaultdict(float)
+
+def timed(mod, name, key):
+    # Wall time per stage, by wrapping the stage functions where the pass looks them up.
+    f = getattr(mod, name, None)
+    if f is None:
+        return
+    @functools.wraps(f)
+    def w(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return f(*a, **k)
+        finally:
+            stages[key] += time.perf_counter() - t0
+    setattr(mod, name, w)
+
 t = time.perf_counter()
 if mode == "bare":
     from mcap.reader import NonSeekingReader
@@ -36,13 +55,36 @@ if mode == "bare":
             n += 1
             nbytes += len(msg.data)
     extra = {"messages": n, "payload_mb": nbytes / 1e6}
+elif mode == "warm":
+    # Compile (or load from numba's cache) the kernels once, outside the measurements.
+    import numpy as np
+    from replay import _kernels as K
+    z, i = np.zeros(2), np.zeros(1, np.int64)
+    K.project_in_window(*[z] * 12, np.zeros(1, np.int64), np.ones(1, np.int64), z[:1], 8.0, i, z[:1], z[:1], z[:1], z[:1], z[:1])
+    K.nearest_on_polyline(z, z, z + 1, z, z + 1, z, z)
+    extra = {}
 elif mode == "pipeline":
     import tempfile
+    import replay.frenet as F
+    import replay.io.aligned_store as S
+    import replay.io.log as L
+    import replay.io.native as N
+    import replay.pipeline as P
+    from replay import _kernels
     from replay.config import ReadConfig
-    from replay.pipeline import run_alignment
+    timed(P, "read_log", "read small channels")
+    timed(N, "decode_prediction_message", "decode predictions")
+    timed(N, "stack_predictions", "stack predictions")
+    timed(P, "align", "align")
+    timed(F, "select_routes", "route selection")
+    timed(F, "_project_core", "projection")
+    timed(P.frenet, "frenet_errors", "frenet total")
+    timed(S.AlignedWriter, "write", "parquet spill")
     with tempfile.TemporaryDirectory() as d:
-        res = run_alignment(path, ReadConfig(), work_dir=Path(d))
+        res = P.run_alignment(path, ReadConfig(), work_dir=Path(d))
         extra = {k: c.total("complete") + c.total("partial") + c.total("no_future") for k, c in res.counts.items()}
+    extra["kernels"] = "numba" if _kernels.enabled() else "numpy"
+    extra["stages"] = dict(stages)
 else:
     raise SystemExit(mode)
 dt = time.perf_counter() - t
@@ -50,9 +92,15 @@ print(json.dumps({"seconds": dt, "peak_rss_mb": resource.getrusage(resource.RUSA
 '''
 
 
-def measure(mode: str, path: Path) -> dict:
-    """Run one measurement in a fresh interpreter and return its JSON line."""
-    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path)], capture_output=True, text=True, check=True)
+def measure(mode: str, path: Path, numba: bool = True) -> dict:
+    """Run one measurement in a fresh interpreter and return its JSON line.
+
+    ``numba`` False sets UQREPLAY_NUMBA=0 in the child: the pure-numpy path.
+    """
+    env = {**os.environ, "UQREPLAY_NUMBA": "1" if numba else "0"}
+    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path)], capture_output=True, text=True, env=env)
+    if out.returncode:
+        raise SystemExit(f"benchmark child {mode} failed:\n{out.stderr}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -84,26 +132,54 @@ def main() -> None:
     ap.add_argument("--sizes-mb", default="100,500", help="comma-separated log sizes to simulate")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=1, help="repeat each measurement, keep the fastest")
+    ap.add_argument(
+        "--kernels", choices=("both", "numba", "numpy"), default="both",
+        help="which projection path to measure (numba: the compiled kernels of the 'fast' extra)",
+    )
+    ap.add_argument("--stages", action="store_true", help="also print wall time per stage of each pass")
     args = ap.parse_args()
+    from replay import _kernels
+
+    paths = ["numba", "numpy"] if args.kernels == "both" else [args.kernels]
+    if "numba" in paths and not _kernels.HAVE_NUMBA:
+        print("numba is not installed: measuring the numpy path only (pip install numba)", file=sys.stderr)
+        paths = [p for p in paths if p != "numba"] or ["numpy"]
     rows = []
     for size in [float(s) for s in args.sizes_mb.split(",")]:
         path = simulated_log(size, args.seed)
+        if "numba" in paths:
+            measure("warm", path)  # compile once (numba's on-disk cache); runs then pay only its loading
         bare = min((measure("bare", path) for _ in range(args.repeats)), key=lambda r: r["seconds"])
-        pipe = min((measure("pipeline", path) for _ in range(args.repeats)), key=lambda r: r["seconds"])
-        rows.append((path, bare, pipe))
-    print(f"{'log':28s} {'MB':>6s} {'msgs':>8s} {'bare s':>7s} {'pass s':>7s} {'ratio':>6s} {'RSS bare':>9s} {'RSS pass':>9s}")
-    for path, bare, pipe in rows:
+        for kind in paths:
+            pipe = min((measure("pipeline", path, kind == "numba") for _ in range(args.repeats)), key=lambda r: r["seconds"])
+            rows.append((path, kind, bare, pipe))
+    print(
+        f"{'log':24s} {'MB':>5s} {'msgs':>7s} {'kernels':>7s} {'bare s':>7s} {'pass s':>7s} {'ratio':>6s} "
+        f"{'RSS bare':>9s} {'RSS pass':>9s}"
+    )
+    for path, kind, bare, pipe in rows:
         print(
-            f"{path.name:28s} {path.stat().st_size / 1e6:6.0f} {bare['messages']:8d} {bare['seconds']:7.2f} "
-            f"{pipe['seconds']:7.2f} {pipe['seconds'] / bare['seconds']:6.2f} {bare['peak_rss_mb']:8.0f}M {pipe['peak_rss_mb']:8.0f}M"
+            f"{path.name:24s} {path.stat().st_size / 1e6:5.0f} {bare['messages']:7d} {pipe['kernels']:>7s} "
+            f"{bare['seconds']:7.2f} {pipe['seconds']:7.2f} {pipe['seconds'] / bare['seconds']:6.2f} "
+            f"{bare['peak_rss_mb']:8.0f}M {pipe['peak_rss_mb']:8.0f}M"
         )
-    if len(rows) > 1:
-        (p0, _, a), (p1, _, b) = rows[0], rows[-1]
-        print(
-            f"peak RSS of the pass grows {b['peak_rss_mb'] / a['peak_rss_mb']:.2f}x while the log grows "
-            f"{p1.stat().st_size / p0.stat().st_size:.2f}x"
-        )
-    print("ratio = (read + decode + align + Frenet + spill) / bare mcap read (NonSeekingReader, validate_crcs=True), same file, same run")
+    if args.stages:
+        for path, kind, _, pipe in rows:
+            st = "  ".join(f"{k} {v:.2f}" for k, v in pipe["stages"].items())
+            print(f"stages, {path.name} [{kind}] (s): {st}")
+    for kind in paths:
+        sub = [r for r in rows if r[1] == kind]
+        if len(sub) > 1:
+            (p0, _, _, a), (p1, _, _, b) = sub[0], sub[-1]
+            grow = (b["peak_rss_mb"] - a["peak_rss_mb"]) / ((p1.stat().st_size - p0.stat().st_size) / 1e8)
+            print(
+                f"[{kind}] peak RSS of the pass grows {b['peak_rss_mb'] / a['peak_rss_mb']:.2f}x while the log grows "
+                f"{p1.stat().st_size / p0.stat().st_size:.2f}x ({grow:.0f} MB per 100 MB of log)"
+            )
+    print(
+        "ratio = (read + decode + align + Frenet + spill) / bare mcap read (NonSeekingReader, validate_crcs=True), "
+        "same file, same run; the numba pass includes loading its cached kernels (~0.6 s)"
+    )
 
 
 if __name__ == "__main__":

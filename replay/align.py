@@ -8,6 +8,7 @@ instance is complete when all T steps are valid; partial instances are counted, 
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,29 @@ class Observed:
     start_heading_rad: NDArrayFloat
 
 
+_KEYS_CACHE: dict[int, tuple[weakref.ref, NDArrayInt | None, int, int]] = {}
+
+
+def _search_keys(tracks: Tracks) -> tuple[NDArrayInt | None, int, int]:
+    """(agent, t) search keys of ``tracks`` (None if they could overflow), t_min and span; cached per Tracks.
+
+    Computed once per Tracks object, not per batch: a streamed log aligns thousands of batches against the
+    same tracks, and rebuilding the keys made alignment quadratic in the log's length.
+    """
+    hit = _KEYS_CACHE.get(id(tracks))
+    if hit is not None and hit[0]() is tracks:
+        return hit[1], hit[2], hit[3]
+    t_min = int(tracks.t_ns.min())
+    span = int(tracks.t_ns.max()) - t_min + 2
+    keys = (tracks.t_ns - t_min) + tracks.agent_index * span if span * (tracks.num_agents + 1) < 2**62 else None
+    for k in [k for k, v in _KEYS_CACHE.items() if v[0]() is None]:
+        del _KEYS_CACHE[k]
+    if len(_KEYS_CACHE) >= 8:
+        _KEYS_CACHE.pop(next(iter(_KEYS_CACHE)))
+    _KEYS_CACHE[id(tracks)] = (weakref.ref(tracks), keys, t_min, span)
+    return keys, t_min, span
+
+
 def _interpolate(
     tracks: Tracks, agent: NDArrayInt, q_ns: NDArrayInt, max_gap_ns: int
 ) -> tuple[NDArrayFloat, NDArrayBool, NDArrayInt]:
@@ -63,10 +87,8 @@ def _interpolate(
     off = tracks.offsets
     # Search each query inside its own agent's rows: a global searchsorted on (agent, t) keys. Offsetting
     # times per agent keeps the keys sorted without overflow: key = t - t_min + agent * span.
-    t_min = int(tracks.t_ns.min())
-    span = int(tracks.t_ns.max()) - t_min + 2
-    if span * (tracks.num_agents + 1) < 2**62:
-        keys = (tracks.t_ns - t_min) + tracks.agent_index * span
+    keys, t_min, span = _search_keys(tracks)
+    if keys is not None:
         tq = np.clip(t - t_min, -1, span - 1)
         hi = np.searchsorted(keys, tq + a * span, side="right")
     else:  # extremely long logs with many agents: search agent by agent (a loop per agent, not per point)

@@ -50,6 +50,11 @@ Conventions, and why:
   choice: s is the vertex's either way and |d| differs by at most 2 ulp; past a turn of more than 90 degrees
   the two segments also disagree on the side, so the sign of d there is a coin toss in both implementations.
   And for points millions of metres off their route, where the float32 screen cannot separate candidates.
+* **The compiled path** (optional: :mod:`replay._kernels`, numba). When numba is installed, every projection
+  goes through one compiled loop instead (:func:`_project_compiled`): the brute force's windows, the float64
+  nearest segment (searched from the hint and pruned by the triangle inequality along the route, with a margin
+  far above rounding), and the same (s, d) arithmetic, so its results are the brute force's. It needs no
+  certificates. ``tests/test_kernels.py`` holds the two paths to each other.
 * **Window arithmetic.** Arc lengths are summed from sqrt(dx^2 + dy^2) (np.hypot before: 4x slower, the same
   to an ulp) and the fast path meets windows in route s exactly (the brute force on the global axis, rounded by
   ~1e-10 m), so a result can differ from the previous implementation's only where a segment's end lies within
@@ -72,6 +77,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from replay import _kernels
 from replay.config import Reference
 from replay.model import LaneMap
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
@@ -131,6 +137,7 @@ _WALK_ITERATIONS = 8
 _FAST_MIN_POINTS_PER_SEGMENT = 10.0  # points per freshly certified segment below which the brute force is cheaper
 # (a segment's certificate costs about as much as the brute force spends on 8 points)
 _THREADS = max(1, int(os.environ.get("UQREPLAY_FRENET_THREADS", "0") or 0) or min(2, os.cpu_count() or 1))
+_COMPILED_MIN_POINTS_PER_THREAD = 32768  # the compiled search splits a batch across threads above this
 _ROUTE_CACHE_MAX = 4096  # lane routes whose certificates a map keeps (see _lane_route_walker)
 
 DEFAULT_MAX_HEADING_DIFF_RAD = np.pi / 2
@@ -422,6 +429,73 @@ def _nearest_segment(seg: _Segments, q: NDArrayFloat, i_lo: NDArrayInt, i_hi: ND
     return j
 
 
+def _window_segments(
+    seg: _Segments, r: NDArrayInt, lo: NDArrayFloat, hi: NDArrayFloat
+) -> tuple[NDArrayInt, NDArrayInt]:
+    """First and last candidate segment (inclusive) of windows ``[lo, hi]`` (P,) in route s on routes ``r`` (P,).
+
+    NaN bounds are unbounded. The windows meet the segments on the global s axis (see :class:`_Segments`).
+    """
+    margin = seg.band / 8
+    length = seg.route_len[r]
+    lo_r = np.where(np.isnan(lo), -np.inf, lo)
+    hi_r = np.where(np.isnan(hi), np.inf, hi)
+    lo_r = np.clip(lo_r, -margin, length + margin)
+    hi_r = np.maximum(np.clip(hi_r, -margin, length + margin), lo_r)
+    i_lo = np.searchsorted(seg.g_hi, r * seg.band + lo_r, side="left")
+    i_hi = np.searchsorted(seg.g_lo, r * seg.band + hi_r, side="right") - 1
+    last = seg.stop[r] - 1
+    i_lo = np.clip(i_lo, seg.first[r], last)
+    i_hi = np.clip(i_hi, i_lo, last)
+    return i_lo, i_hi
+
+
+def _project_compiled(
+    seg: _Segments,
+    route: NDArrayInt,
+    pts: NDArrayFloat,
+    lo: NDArrayFloat,
+    hi: NDArrayFloat,
+    hint: NDArrayFloat | None,
+) -> NDArrayFloat:
+    """:func:`_project_brute` by the compiled kernel (:func:`replay._kernels.project_in_window`): the same
+    windows, the same float64 nearest segment (lowest index on exact ties) and the same (s, d) arithmetic.
+
+    The search starts at the hint's segment (the window's first without a hint) and prunes with the triangle
+    inequality along the route, so it evaluates a handful of segments per point and needs no certificates.
+    """
+    p = pts.shape[0]
+    if p == 0:
+        return np.zeros((0, 2))
+    prune = seg.cache.get("prune")
+    if prune is None:
+        nonempty = seg.stop > seg.first
+        s_begin = seg.s_start.copy()
+        s_end = seg.s_start + seg.length
+        s_begin[seg.first[nonempty]] = -np.inf
+        s_end[seg.stop[nonempty] - 1] = np.inf
+        prune = seg.cache["prune"] = (s_begin, s_end)
+    hint = np.full(p, np.nan) if hint is None else hint
+    qx, qy = pts[:, 0], pts[:, 1]
+
+    def run(a: int, b: int) -> tuple[NDArrayFloat, NDArrayFloat]:
+        return _kernels.project_in_window(
+            seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, prune[0], prune[1],
+            seg.g_start, seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band,
+            route[a:b], qx[a:b], qy[a:b], lo[a:b], hi[a:b], hint[a:b],
+        )
+
+    out = np.empty((p, 2))
+    # The kernel releases the GIL: large batches run as _THREADS slices (the result does not depend on it).
+    n = _THREADS if p >= _COMPILED_MIN_POINTS_PER_THREAD * _THREADS else 1
+    cuts = [p * i // n for i in range(n + 1)]
+    parts = list(_pool().map(lambda i: run(cuts[i], cuts[i + 1]), range(n))) if n > 1 else [run(0, p)]
+    for i, (s, d) in enumerate(parts):
+        out[cuts[i] : cuts[i + 1], 0] = s
+        out[cuts[i] : cuts[i + 1], 1] = d
+    return out
+
+
 def _project_brute(
     seg: _Segments, route: NDArrayInt, pts: NDArrayFloat, lo: NDArrayFloat, hi: NDArrayFloat
 ) -> NDArrayFloat:
@@ -447,17 +521,7 @@ def _project_brute(
         return out
     r = route[idx]
     q = pts[idx]
-    margin = seg.band / 8
-    length = seg.route_len[r]
-    lo_r = np.where(np.isnan(lo[idx]), -np.inf, lo[idx])
-    hi_r = np.where(np.isnan(hi[idx]), np.inf, hi[idx])
-    lo_r = np.clip(lo_r, -margin, length + margin)
-    hi_r = np.maximum(np.clip(hi_r, -margin, length + margin), lo_r)
-    i_lo = np.searchsorted(seg.g_hi, r * seg.band + lo_r, side="left")
-    i_hi = np.searchsorted(seg.g_lo, r * seg.band + hi_r, side="right") - 1
-    last = seg.stop[r] - 1
-    i_lo = np.clip(i_lo, seg.first[r], last)
-    i_hi = np.clip(i_hi, i_lo, last)
+    i_lo, i_hi = _window_segments(seg, r, lo[idx], hi[idx])
 
     j = _nearest_segment(seg, q, i_lo, i_hi)
 
@@ -1493,6 +1557,8 @@ def _project_core(
         hint: (P,) expected s of each point, or None (brute force). Points whose hint or window is not finite,
             or whose window is wider than the cached walker's, go to the brute force.
     """
+    if _kernels.enabled():
+        return _project_compiled(seg, route, pts, lo, hi, hint)
     if hint is None:
         return _project_brute(seg, route, pts, lo, hi)
     ok = _route_ok(seg, route) & _finite_xy(pts)
@@ -2086,6 +2152,8 @@ class _MapGeometry:
         hi = length.copy()
         if extend_end:
             hi[-1] = np.inf
+        if _kernels.enabled():
+            return self._nearest_compiled(lane, pts, a, u, hi, dist, foot_s, segi)
         if s1 - s0 > 8 * _CERT_BLOCK and n > 64:  # long lanes: pruned by runs (short ones: dense is faster)
             return self._nearest_pruned(lane, pts, a, u, hi, dist, foot_s, segi)
         # Segments along axis 0, points along axis 1: numpy's inner loops run over the (many) points.
@@ -2103,6 +2171,29 @@ class _MapGeometry:
             dist[c0 : c0 + step] = np.sqrt(d2[k, cols])
             foot_s[c0 : c0 + step] = self.seg_s[s0 + k] + tc[k, cols]
             segi[c0 : c0 + step] = s0 + k
+        return dist, foot_s, segi
+
+    def _nearest_compiled(
+        self,
+        lane: int,
+        pts: NDArrayFloat,
+        a: NDArrayFloat,
+        u: NDArrayFloat,
+        hi: NDArrayFloat,
+        dist: NDArrayFloat,
+        foot_s: NDArrayFloat,
+        segi: NDArrayInt,
+    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt]:
+        """:meth:`nearest_on_lane` by the compiled dense search (the same arithmetic and tie rule)."""
+        s0 = int(self.seg_off[lane])
+        ii = np.flatnonzero(_finite_xy(pts))
+        if ii.size == 0:
+            return dist, foot_s, segi
+        q = pts if ii.size == pts.shape[0] else pts[ii]
+        k, d2, tc = _kernels.nearest_on_polyline(a[:, 0], a[:, 1], u[:, 0], u[:, 1], hi, q[:, 0], q[:, 1])
+        dist[ii] = np.sqrt(d2)
+        foot_s[ii] = self.seg_s[s0 + k] + tc
+        segi[ii] = s0 + k
         return dist, foot_s, segi
 
     def _nearest_pruned(
@@ -2653,7 +2744,9 @@ def frenet_errors(
     seg, row = routes._segments()
     # One walker (certificates) for all three projections, if the batch is large enough to repay it.
     w_need = max(2.0 * window_m, max_lag_m + 2.0 * window_m)
-    if reference is Reference.MAP and lane_map is not None and routes.routes:
+    if _kernels.enabled():
+        pass  # the compiled search needs no certificates
+    elif reference is Reference.MAP and lane_map is not None and routes.routes:
         _lane_route_walker(seg, routes, lane_map, w_need, b * (k + 1) * t)
     else:
         _walker(seg, w_need, b * (k + 1) * t)

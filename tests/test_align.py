@@ -77,3 +77,42 @@ def test_start_state_at_t0():
     obs = align(_tracks({"a": EVERY_100}), _batch("a", 550), 0.3)
     assert obs.start_xy_m[0, 0] == pytest.approx(5.5)
     assert obs.start_heading_rad[0] == 0.0
+
+
+# ------------------------------------------------------------------------------------------------------
+# Tracks as the reader collects them (the input of alignment)
+# ------------------------------------------------------------------------------------------------------
+
+
+def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Rows collected across several small blocks build the same Tracks as the packed float32 values say;
+    a hand-written message with nested float64 arrays keeps its float64 precision (the column is widened)."""
+    import orjson
+
+    from replay.io import native
+
+    monkeypatch.setattr(native._RowBlocks, "BLOCK_ROWS", 4)
+    acc = native.TracksAccumulator()
+    rng = np.random.default_rng(0)
+    frames = []
+    for i in range(7):  # 3 agents per frame, the same list each time, then a new agent
+        ids = ["b", "a", "c"] if i < 6 else ["d", "a"]
+        xy = rng.normal(0, 100, (len(ids), 2)).astype(np.float32)
+        frames.append((ids, xy))
+        data = native.encode_tracks_frame(
+            1_000 + i * 100, ids, ["car"] * len(ids), xy, np.zeros(len(ids)), np.zeros((len(ids), 2)),
+            np.ones((len(ids), 2)), "a",
+        )
+        acc.add(native.RawMessage("/tracks", 0, data))
+    nested = orjson.dumps({"stamp_ns": 2_000, "ids": ["a"], "category": ["car"], "xy_m": [[0.1, 1.0 / 3.0]]})
+    acc.add(native.RawMessage("/tracks", 0, nested))
+    tr = acc.build()
+    assert acc.messages == 8
+    assert tr.agent_ids.tolist() == ["a", "b", "c", "d"]
+    assert tr.offsets.tolist() == [0, 8, 14, 20, 21]
+    a_rows = slice(0, 8)
+    want_a = np.array([f[1][f[0].index("a")] for f in frames], dtype=np.float64)
+    np.testing.assert_array_equal(tr.xy_m[a_rows][:7], want_a)
+    assert tr.xy_m[7].tolist() == [0.1, 1.0 / 3.0]  # not rounded to float32
+    assert tr.t_ns[a_rows].tolist() == [1_000 + i * 100 for i in range(7)] + [2_000]
+    assert np.isnan(tr.heading_rad[7]) and tr.is_ego.tolist() == [True, False, False, False]

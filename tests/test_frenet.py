@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from replay import frenet
+from replay import _kernels, frenet
 from replay.config import Reference
 from replay.frenet import (
     frenet_errors,
@@ -21,6 +21,17 @@ from replay.frenet import (
     to_xy_batched,
 )
 from replay.model import LaneMap
+
+
+@pytest.fixture
+def numpy_path():
+    """Force the pure-numpy projection (tests of its fast path's own machinery: walk, certificates, caches).
+
+    Elsewhere the default path runs: the compiled kernels when numba is installed (tests/test_kernels.py checks
+    the two against each other)."""
+    prev = _kernels.set_enabled(False)
+    yield
+    _kernels.set_enabled(prev)
 
 SQRT8 = float(np.sqrt(8.0))
 LINE = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0]])
@@ -572,7 +583,7 @@ def test_fast_path_equals_brute_force(seed: int, offset: tuple, monkeypatch: pyt
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * (1.0 + np.abs(np.asarray(offset)).max()))
 
 
-def test_fast_path_settles_most_points_itself(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fast_path_settles_most_points_itself(monkeypatch: pytest.MonkeyPatch, numpy_path: None) -> None:
     """The walk certifies nearly every point; the pruned exact search takes the rest; the brute force is left
     only with points whose window is unbounded (NaN s0)."""
     monkeypatch.setattr(frenet, "_FAST_MIN_POINTS_PER_SEGMENT", 0.0)
@@ -597,7 +608,7 @@ def test_fast_path_settles_most_points_itself(monkeypatch: pytest.MonkeyPatch) -
 
 
 @pytest.mark.parametrize("threads, chunk", [(1, frenet._WALK_CHUNK), (2, 256), (1, 64)])
-def test_fast_path_independent_of_threads_and_chunks(threads: int, chunk: int, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fast_path_independent_of_threads_and_chunks(threads: int, chunk: int, monkeypatch: pytest.MonkeyPatch, numpy_path: None) -> None:
     monkeypatch.setattr(frenet, "_FAST_MIN_POINTS_PER_SEGMENT", 0.0)
     routes = _test_routes()
     b = _test_paths(routes, 200, 9)
@@ -608,7 +619,7 @@ def test_fast_path_independent_of_threads_and_chunks(threads: int, chunk: int, m
     assert np.array_equal(got, ref, equal_nan=True)
 
 
-def test_fast_path_explicit_hints_and_batched_points(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fast_path_explicit_hints_and_batched_points(monkeypatch: pytest.MonkeyPatch, numpy_path: None) -> None:
     """project / project_batched with hints take the fast path too (windows of any width up to the walker's)."""
     monkeypatch.setattr(frenet, "_FAST_MIN_POINTS_PER_SEGMENT", 0.0)
     rng = np.random.default_rng(4)
@@ -686,7 +697,7 @@ def test_disk_piece_is_exact() -> None:
     assert np.median(slack) < 1e-6 and np.mean(np.asarray(slack) < 1e-3) > 0.6
 
 
-def test_sharp_corner_vertex_sign_as_brute_force(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_sharp_corner_vertex_sign_as_brute_force(monkeypatch: pytest.MonkeyPatch, numpy_path: None) -> None:
     """Past a 90 degree turn the two segments at a vertex disagree on the side of a point in the corner's shadow;
     the sign of d is then the brute force's (the segment with the smaller rounded distance)."""
     monkeypatch.setattr(frenet, "_FAST_MIN_POINTS_PER_SEGMENT", 0.0)
@@ -703,7 +714,7 @@ def test_sharp_corner_vertex_sign_as_brute_force(monkeypatch: pytest.MonkeyPatch
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
-def test_nearest_on_lane_pruned_equals_dense(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_nearest_on_lane_pruned_equals_dense(monkeypatch: pytest.MonkeyPatch, numpy_path: None) -> None:
     """Long lanes are searched run by run; the result is the dense search's, bit for bit."""
     ring = _arc(400, 30.0, 0.0, 1.9 * np.pi)
     wiggle = np.stack([np.linspace(0, 300, 301), 5 * np.sin(np.linspace(0, 300, 301) / 20)], axis=1) + [0, 100]
@@ -721,7 +732,7 @@ def test_nearest_on_lane_pruned_equals_dense(monkeypatch: pytest.MonkeyPatch) ->
                 assert np.array_equal(f, d, equal_nan=True)
 
 
-def test_frenet_errors_fast_equals_brute_and_route_cache(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_frenet_errors_fast_equals_brute_and_route_cache(monkeypatch: pytest.MonkeyPatch, numpy_path: None) -> None:
     """frenet_errors on a roundabout map with many instances: the fast path (a cold and then a warm route
     certificate cache, on two different batches) gives exactly the brute force's errors."""
     m = _roundabout_map()

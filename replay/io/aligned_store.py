@@ -34,8 +34,11 @@ _SCALAR_COLUMNS = ("t0_ns", "log_time_ns", "agent_id", "agent_index", "scenario"
 
 
 def _fixed_list(values: np.ndarray, n: int) -> pa.FixedSizeListArray:
+    # Non-nullable items and lists: Parquet then writes no definition levels (NaN is a value, not a null),
+    # which makes writing ~25 % and reading ~3x faster.
     flat = np.ascontiguousarray(values).reshape(-1)
-    return pa.FixedSizeListArray.from_arrays(pa.array(flat), n)
+    item = pa.from_numpy_dtype(flat.dtype)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=item), type=pa.list_(pa.field("item", item, nullable=False), n))
 
 
 @dataclass(frozen=True)
@@ -70,26 +73,30 @@ class AlignedWriter:
                     f"T={p.num_steps} after K={k}, T={t} earlier in the channel; T must be constant and K may "
                     "not exceed the first cycle's"
                 )
+        every = keep is None or bool(np.all(keep))
         sel = np.arange(p.num_instances) if keep is None else np.flatnonzero(keep)
         if sel.size == 0:
             return
         pad = k - p.num_modes
 
+        def rows(a: np.ndarray) -> np.ndarray:
+            return a if every else a[sel]  # no copy of the (B, K, T, 2) arrays when every row is kept
+
         def padk(a: np.ndarray, fill: float | bool) -> np.ndarray:
             if pad == 0:
-                return a[sel]
+                return rows(a)
             widths = [(0, 0)] * a.ndim
             widths[1] = (0, pad)
-            return np.pad(a[sel], widths, constant_values=fill)
+            return np.pad(rows(a), widths, constant_values=fill)
 
         arrays = {
             "mode_prob": padk(p.mode_prob, 0.0),
             "mode_mask": padk(p.mode_mask, False),
             "pred_xy_m": padk(p.xy_m, np.nan),
-            "gt_xy_m": aligned.gt_xy_m[sel],
-            "gt_valid": aligned.gt_valid[sel],
+            "gt_xy_m": rows(aligned.gt_xy_m),
+            "gt_valid": rows(aligned.gt_valid),
             "pred_sd_m": padk(aligned.pred_sd_m, np.nan),
-            "gt_sd_m": aligned.gt_sd_m[sel],
+            "gt_sd_m": rows(aligned.gt_sd_m),
         }
         cols = {
             "t0_ns": pa.array(p.t0_ns[sel]),
@@ -104,8 +111,10 @@ class AlignedWriter:
         }
         for name, (shape, dtype) in _ARRAY_COLUMNS.items():
             n = int(np.prod(shape(k, t)))
-            cols[name] = _fixed_list(arrays[name].astype(dtype), n)
-        table = pa.table(cols)
+            cols[name] = _fixed_list(arrays[name].astype(dtype, copy=False), n)
+        names = list(cols)
+        arrs = [cols[c] for c in names]
+        table = pa.Table.from_arrays(arrs, schema=pa.schema([pa.field(c, a.type, nullable=False) for c, a in zip(names, arrs)]))
         if self._writer is None:
             meta = {
                 b"uqreplay.predictor": self.meta.predictor.encode(),
@@ -114,9 +123,11 @@ class AlignedWriter:
                 b"uqreplay.step_s": repr(self.meta.step_s).encode(),
                 b"uqreplay.first_step": str(self.meta.first_step).encode(),
             }
+            # No compression: float32 coordinates are noise to lz4 (it saved 10 % of the size for ~15 % more
+            # write and read time); dictionaries only for the agent ids, no statistics.
             self._writer = pq.ParquetWriter(
-                self.path, table.schema.with_metadata(meta), compression="lz4",
-                use_dictionary=["agent_id"], write_statistics=False,  # float columns: dictionaries only cost time
+                self.path, table.schema.with_metadata(meta), compression="none",
+                use_dictionary=["agent_id"], write_statistics=False,
             )
         self._writer.write_table(table.replace_schema_metadata(self._writer.schema.metadata))
         self.rows += sel.size

@@ -54,9 +54,11 @@ def _field(obj: dict[str, Any], name: str, msg: RawMessage) -> Any:
         raise LogFormatError(f"{_where(msg)}: required field '{name}' is missing") from None
 
 
-def _array(obj: dict[str, Any], name: str, msg: RawMessage, shape: tuple[int | None, ...]) -> np.ndarray:
+def _array(
+    obj: dict[str, Any], name: str, msg: RawMessage, shape: tuple[int | None, ...], keep_float32: bool = False
+) -> np.ndarray:
     try:
-        return unpack(_field(obj, name, msg), name, shape)
+        return unpack(_field(obj, name, msg), name, shape, keep_float32)
     except PackedError as exc:
         raise LogFormatError(f"{_where(msg)}: {exc}") from None
 
@@ -102,18 +104,101 @@ def decode_lane_map(msg: RawMessage) -> LaneMap:
         raise LogFormatError(f"{_where(msg)}: {exc}") from None
 
 
+class _RowBlocks:
+    """Rows appended into preallocated blocks: no small array per message, and one copy at the end.
+
+    A long log's tracks are millions of rows arriving a few dozen per message. Lists of per-message arrays
+    cost ~100 bytes of object overhead per array and a full second copy when concatenated; blocks of
+    :data:`BLOCK_ROWS` rows cost neither (the last block is trimmed).
+    """
+
+    BLOCK_ROWS = 1 << 16
+
+    def __init__(self, columns: dict[str, tuple[tuple[int, ...], np.dtype | type]]) -> None:
+        self._spec = columns
+        self._full: list[dict[str, np.ndarray]] = []
+        self._cur: dict[str, np.ndarray] | None = None
+        self._used = 0
+        self.rows = 0
+
+    def _new_block(self, at_least: int) -> None:
+        if self._cur is not None:
+            self._full.append({k: v[: self._used] for k, v in self._cur.items()})
+        n = max(self.BLOCK_ROWS, at_least)
+        self._cur = {k: np.empty((n, *shape), dtype=dt) for k, (shape, dt) in self._spec.items()}
+        self._used = 0
+
+    def widen(self, name: str, values: np.ndarray) -> None:
+        """Store column ``name`` as float64 from now on if ``values`` are not exact in its float32 (hand-written
+        nested arrays, float64 packed arrays)."""
+        shape, dt = self._spec[name]
+        if dt == np.float64 or np.array_equal(values.astype(dt), values, equal_nan=True):
+            return
+        self._spec[name] = (shape, np.float64)
+        self._full = [{**b, name: b[name].astype(np.float64)} for b in self._full]
+        if self._cur is not None:
+            self._cur[name] = self._cur[name].astype(np.float64)
+
+    def append(self, n: int) -> dict[str, np.ndarray]:
+        """Reserve ``n`` rows; returns a view per column to fill."""
+        if self._cur is None or self._used + n > next(iter(self._cur.values())).shape[0]:
+            self._new_block(n)
+        a = self._used
+        self._used += n
+        self.rows += n
+        return {k: v[a : a + n] for k, v in self._cur.items()}
+
+    def column(self, name: str) -> np.ndarray:
+        """Every row of one column, in order (one array)."""
+        parts = [b[name] for b in self._full]
+        if self._cur is not None:
+            parts.append(self._cur[name][: self._used])
+        if not parts:
+            shape, dt = self._spec[name]
+            return np.empty((0, *shape), dtype=dt)
+        return parts[0].copy() if len(parts) == 1 else np.concatenate(parts)
+
+
 class TracksAccumulator:
-    """Collects ``uqreplay.TrackedObjects`` messages, then builds :class:`Tracks` once."""
+    """Collects ``uqreplay.TrackedObjects`` messages, then builds :class:`Tracks` once.
+
+    Rows are kept compactly while they arrive: float32 as logged (packed arrays are float32, so nothing is lost
+    before :class:`Tracks` widens them to float64), agent ids and categories as small integer codes, in
+    preallocated blocks. About 40 bytes per observation, against 56 in the built :class:`Tracks`.
+    """
 
     def __init__(self, use_log_time: bool = False) -> None:
         self._use_log_time = use_log_time
-        self._cols: dict[str, list[np.ndarray]] = {k: [] for k in ("id", "t", "xy", "yaw", "v", "size", "cat")}
+        f32 = np.float32
+        self._rows = _RowBlocks(
+            {"id": ((), np.int32), "t": ((), np.int64), "xy": ((2,), f32), "yaw": ((), f32), "v": ((2,), f32),
+             "size": ((2,), f32), "cat": ((), np.int16)}
+        )
         # Agent ids and categories become small integer codes as they arrive: one string per agent, not
         # one per observation, keeps a long log's tracks compact while they are collected.
         self._id_code: dict[str, int] = {}
         self._cat_code: dict[str, int] = {}
+        # Consecutive frames mostly list the same agents: the last id and category lists and their codes.
+        self._last_ids: list | None = None
+        self._last_id_codes = np.zeros(0, np.int32)
+        self._last_cats: list | None = None
+        self._last_cat_codes = np.zeros(0, np.int16)
         self._ego: set[str] = set()
         self.messages = 0
+
+    def _id_codes(self, ids: list) -> np.ndarray:
+        if ids != self._last_ids:
+            codes = self._id_code
+            self._last_id_codes = np.fromiter((codes.setdefault(str(i), len(codes)) for i in ids), np.int32, len(ids))
+            self._last_ids = ids
+        return self._last_id_codes
+
+    def _cat_codes(self, cat: list) -> np.ndarray:
+        if cat != self._last_cats:
+            cats = self._cat_code
+            self._last_cat_codes = np.fromiter((cats.setdefault(str(x), len(cats)) for x in cat), np.int16, len(cat))
+            self._last_cats = cat
+        return self._last_cat_codes
 
     def add(self, msg: RawMessage) -> None:
         """Decode one message and keep its rows."""
@@ -123,27 +208,34 @@ class TracksAccumulator:
             raise LogFormatError(f"{_where(msg)}: field 'ids' must be a list of strings")
         n = len(ids)
         t = _stamp(obj, msg, self._use_log_time)
-        c = self._cols
-        codes = self._id_code
-        c["id"].append(np.fromiter((codes.setdefault(str(i), len(codes)) for i in ids), dtype=np.int32, count=n))
-        c["t"].append(np.full(n, t, dtype=np.int64))
-        c["xy"].append(_array(obj, "xy_m", msg, (n, 2)))
-        c["yaw"].append(_array(obj, "heading_rad", msg, (n,)) if "heading_rad" in obj else np.full(n, np.nan))
-        c["v"].append(_array(obj, "velocity_m_per_s", msg, (n, 2)) if "velocity_m_per_s" in obj else np.full((n, 2), np.nan))
-        c["size"].append(_array(obj, "size_m", msg, (n, 2)) if "size_m" in obj else np.full((n, 2), np.nan))
+        # Decode and check every field before any row is kept: a bad message leaves the accumulator as it was.
+        xy = _array(obj, "xy_m", msg, (n, 2), keep_float32=True)
+        yaw = _array(obj, "heading_rad", msg, (n,), keep_float32=True) if "heading_rad" in obj else np.nan
+        v = _array(obj, "velocity_m_per_s", msg, (n, 2), keep_float32=True) if "velocity_m_per_s" in obj else np.nan
+        size = _array(obj, "size_m", msg, (n, 2), keep_float32=True) if "size_m" in obj else np.nan
+        for name, a in (("xy", xy), ("yaw", yaw), ("v", v), ("size", size)):
+            if isinstance(a, np.ndarray) and a.dtype == np.float64:
+                self._rows.widen(name, a)
         cat = obj.get("category") or ["unknown"] * n
         if len(cat) != n:
             raise LogFormatError(f"{_where(msg)}: field 'category' has {len(cat)} entries for {n} ids")
-        cats = self._cat_code
-        c["cat"].append(np.fromiter((cats.setdefault(str(x), len(cats)) for x in cat), dtype=np.int16, count=n))
+        id_codes = self._id_codes(ids)
+        cat_codes = self._cat_codes(cat)
+        r = self._rows.append(n)
+        r["id"][:] = id_codes
+        r["t"][:] = t
+        r["xy"][:] = xy
+        r["yaw"][:] = yaw
+        r["v"][:] = v
+        r["size"][:] = size
+        r["cat"][:] = cat_codes
         if obj.get("ego_id"):
             self._ego.add(str(obj["ego_id"]))
         self.messages += 1
 
     def build(self) -> Tracks:
         """All rows as :class:`Tracks`, sorted by (agent, t)."""
-        c = self._cols
-        if not c["t"]:
+        if self._rows.rows == 0:
             return Tracks.from_rows(
                 np.zeros(0, str), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
                 np.zeros((0, 2)), np.zeros(0, str),
@@ -154,15 +246,16 @@ class TracksAccumulator:
         rank = np.empty(order.size, dtype=np.int64)
         rank[order] = np.arange(order.size)
         cat_names = np.array(list(self._cat_code), dtype=str)
+        col = self._rows.column
         return Tracks.from_coded_rows(
             names[order],
-            rank[np.concatenate(c["id"])],
-            np.concatenate(c["t"]),
-            np.concatenate(c["xy"]),
-            np.concatenate(c["yaw"]),
-            np.concatenate(c["v"]),
-            np.concatenate(c["size"]),
-            cat_names[np.concatenate(c["cat"])],
+            rank[col("id")],
+            col("t"),
+            col("xy"),
+            col("yaw"),
+            col("v"),
+            col("size"),
+            cat_names[col("cat")],
             ego_ids=frozenset(self._ego),
         )
 
@@ -229,8 +322,9 @@ def decode_prediction_message(msg: RawMessage, use_log_time: bool = False, fallb
         log_time_ns=msg.log_time_ns,
         ids=[str(i) for i in ids],
         num_modes=num_modes,
-        mode_prob=_array(obj, "mode_prob", msg, (total,)),
-        xy_m=_array(obj, "xy_m", msg, (total, t_steps, 2)),
+        # float32 views of the decoded bytes, as logged: stack_predictions widens them as it pads (one copy).
+        mode_prob=_array(obj, "mode_prob", msg, (total,), keep_float32=True),
+        xy_m=_array(obj, "xy_m", msg, (total, t_steps, 2), keep_float32=True),
     )
 
 

@@ -7,6 +7,7 @@ nested arrays are accepted too, for hand-written logs.
 from __future__ import annotations
 
 import base64
+import binascii
 from typing import Any
 
 import numpy as np
@@ -24,13 +25,18 @@ def pack(array: np.ndarray, dtype: str = "float32") -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode("ascii")}
 
 
-def unpack(value: Any, field: str, shape: tuple[int | None, ...] | None = None) -> np.ndarray:
-    """Decode a packed or nested-list field into a float64 array.
+def unpack(
+    value: Any, field: str, shape: tuple[int | None, ...] | None = None, keep_float32: bool = False
+) -> np.ndarray:
+    """Decode a packed or nested-list field into a float64 array (or float32, see ``keep_float32``).
 
     Args:
         value: a PackedArray dict, or nested lists of numbers.
         field: field name, for error messages.
         shape: expected shape; None entries match any size.
+        keep_float32: return a float32 packed array as it is logged: a read-only float32 view of the decoded
+            bytes, no copy (for decoders that copy it into a larger buffer anyway). Float64 packed arrays and
+            nested lists, which may carry more precision, still come back as float64.
 
     Raises:
         PackedError: naming the field, when the bytes, dtype or shape are inconsistent.
@@ -39,18 +45,23 @@ def unpack(value: Any, field: str, shape: tuple[int | None, ...] | None = None) 
         try:
             dt = _DTYPES[value["dtype"]]
             declared = tuple(int(s) for s in value["shape"])
-            raw = base64.b64decode(value["data"], validate=False)
+            data = value["data"]
+            raw = binascii.a2b_base64(data) if isinstance(data, str) else base64.b64decode(data, validate=False)
         except KeyError as exc:
             raise PackedError(f"field {field}: packed array lacks {exc} or has an unknown dtype") from None
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, binascii.Error) as exc:
             raise PackedError(f"field {field}: packed array is malformed ({exc})") from None
-        n = int(np.prod(declared)) if declared else 1
-        if len(raw) != n * dt.itemsize:
+        n = 1
+        for d in declared:
+            n *= d
+        if len(raw) != n * dt.itemsize or n < 0:
             raise PackedError(
                 f"field {field}: {len(raw)} bytes do not match shape {list(declared)} of {value['dtype']} "
                 f"({n * dt.itemsize} bytes expected)"
             )
-        out = np.frombuffer(raw, dtype=dt).reshape(declared).astype(np.float64)
+        out = np.frombuffer(raw, dtype=dt).reshape(declared)
+        if not (keep_float32 and out.dtype == np.float32):
+            out = out.astype(np.float64)
     elif isinstance(value, list):
         try:
             out = np.asarray(value, dtype=np.float64)

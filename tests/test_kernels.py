@@ -1,0 +1,179 @@
+"""The optional compiled kernels (numba) against the pure-numpy path: the same (s, d), point by point.
+
+The numpy path is the reference and the default without numba. Where numba is installed, the compiled
+window search must give what the numpy fast path and brute force give: same NaN pattern, same values (to
+1e-12 m, and in practice bitwise), on adversarial routes, on a roundabout map through ``frenet_errors``, and
+on the demo log through the pipeline's ``align_batch``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_frenet import _arc, _roundabout_map, _test_paths, _test_routes, _wavy_route
+
+from replay import _kernels, frenet
+from replay.frenet import frenet_errors, project, project_batched, project_path_batched
+
+needs_numba = pytest.mark.skipif(not _kernels.HAVE_NUMBA, reason="numba is not installed (the optional 'fast' extra)")
+
+
+class _Path:
+    """Run a callable on the numpy path and on the compiled path."""
+
+    @staticmethod
+    def both(fn, *args, **kwargs):  # noqa: ANN001, ANN205
+        prev = _kernels.set_enabled(False)
+        try:
+            ref = fn(*args, **kwargs)
+            _kernels.set_enabled(True)
+            got = fn(*args, **kwargs)
+        finally:
+            _kernels.set_enabled(prev)
+        return ref, got
+
+
+def _assert_same(ref: np.ndarray, got: np.ndarray, atol: float = 1e-12, name: str = "") -> None:
+    np.testing.assert_array_equal(np.isnan(ref), np.isnan(got), err_msg=f"{name}: NaN pattern")
+    np.testing.assert_allclose(got, ref, rtol=0, atol=atol, err_msg=name)
+
+
+def test_switch_and_missing_numba_message() -> None:
+    """set_enabled toggles and returns the previous state; without numba, turning it on is a clear error."""
+    if not _kernels.HAVE_NUMBA:
+        assert not _kernels.enabled()
+        with pytest.raises(RuntimeError, match="numba is not installed; install the 'fast' extra"):
+            _kernels.set_enabled(True)
+        return
+    prev = _kernels.set_enabled(False)
+    try:
+        assert not _kernels.enabled()
+        assert _kernels.set_enabled(True) is False
+        assert _kernels.enabled()
+    finally:
+        _kernels.set_enabled(prev)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed, offset", [(1, (0.0, 0.0)), (2, (512_345.0, 5_412_345.0)), (4, (0.0, 0.0))],
+                         ids=["local", "utm_offset", "local_2"])
+def test_paths_compiled_equal_numpy(seed: int, offset: tuple) -> None:
+    """Windowed path projection on curves, a doubly driven ring, a hairpin, sharp corners and uneven spacing,
+    with drifting, straight-on, stationary and NaN paths and unknown starts (whole-route searches)."""
+    routes = [r + np.array(offset) for r in _test_routes()]
+    b = _test_paths(routes, 500, seed)
+    ref, got = _Path.both(project_path_batched, routes, b["route"], b["paths"], b["s0"], start_xy_m=b["start"])
+    assert ref.shape == (500, 80, 2)
+    _assert_same(ref, got, atol=1e-12 * (1.0 + max(abs(v) for v in offset)))
+    assert np.isfinite(got).mean() > 0.9
+
+
+@needs_numba
+def test_compiled_equals_brute_force_dense_float64() -> None:
+    """Far and near points, hints off by up to 5 m, narrow windows: the compiled search equals the numpy brute
+    force (whose nearest segment is the float64 dense minimum) at every point."""
+    rng = np.random.default_rng(3)
+    route = _wavy_route()
+    pts = np.concatenate([route[rng.integers(0, 201, 400)] + rng.normal(0, 0.3, (400, 2)),
+                          route[rng.integers(0, 201, 400)] + rng.normal(0, 25.0, (400, 2))])
+    hint = project(route, pts)[:, 0] + rng.uniform(-5, 5, 800)
+    seg = frenet._Segments.from_routes([route])
+    r = np.zeros(800, np.int64)
+    for win in (2.0, 6.0, 40.0):
+        want = frenet._project_brute(seg, r, pts, hint - win, hint + win)
+        prev = _kernels.set_enabled(True)
+        try:
+            got = frenet._project_core(seg, r, pts, hint - win, hint + win, hint)
+        finally:
+            _kernels.set_enabled(prev)
+        _assert_same(want, got, name=f"window {win}")
+
+
+@needs_numba
+def test_nan_points_routes_hints_and_unbounded_windows() -> None:
+    """NaN points and invalid routes give NaN; NaN hints and infinite windows search the whole route; both paths
+    agree, including on a ring driven twice (exact ties between coincident laps go to the lower index)."""
+    lap = _arc(200, 15.0, 0.0, 2 * np.pi)
+    ring = np.concatenate([lap, lap[1:]])  # two bitwise coincident laps: exact ties
+    line = np.array([[0.0, 50.0], [30.0, 50.0]])
+    pts = np.array([[0.0, 15.5], [0.0, -14.0], [np.nan, 1.0], [10.0, 51.0], [40.0, 49.0], [-5.0, 52.0]])
+    route = np.array([0, 0, 0, 1, 1, 5])  # route 5 does not exist
+    hint = np.array([np.nan, 80.0, 3.0, np.nan, 35.0, 0.0])
+    ref, got = _Path.both(project_batched, [ring, line], route, pts, s_hint_m=hint, window_m=10.0)
+    _assert_same(ref, got)
+    assert np.isnan(got[2]).all() and np.isnan(got[5]).all()
+    assert got[0].tolist() == pytest.approx([7.5 * np.pi, -0.5], abs=1e-2)  # first lap: the lower index wins
+    assert got[4].tolist() == pytest.approx([40.0, -1.0])  # past the end: along the end tangent
+    ref, got = _Path.both(project_batched, [ring, line], route, pts)  # no hints: unbounded windows
+    _assert_same(ref, got)
+
+
+def _roundabout_batch(rng: np.random.Generator, n: int) -> dict:
+    k, t = 4, 60
+    ring = _arc(200, 20.0, -np.pi / 2, 1.5 * np.pi)
+    path = np.concatenate([np.stack([np.zeros(41), np.linspace(-60, -20, 41)], axis=1), ring[1:]])
+    sp = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    s = rng.uniform(0, 100, n)
+    sq = s[:, None] + rng.uniform(0, 12, (n, 1)) * 0.1 * np.arange(t + 1)[None, :]
+    xy = np.stack([np.interp(sq, sp, path[:, 0]), np.interp(sq, sp, path[:, 1])], axis=-1) + rng.normal(0, 0.3, (n, t + 1, 2))
+    pred = np.repeat(xy[:, None, 1:], k, axis=1) + rng.normal(0, 1.0, (n, k, t, 2)) * np.arange(k)[None, :, None, None]
+    pred[:, 2] += np.linspace(0, 8, t)[None, :, None] * np.array([1.0, 0.0])
+    pred[:, 3] += np.linspace(0, 30, t)[None, :, None] * np.array([0.0, -1.0])  # far off, backwards
+    return dict(start_xy_m=xy[:, 0], start_heading_rad=np.full(n, np.pi / 2), pred_xy_m=pred,
+                mode_prob=rng.dirichlet(np.ones(k), n), mode_mask=rng.random((n, k)) > 0.1,
+                gt_xy_m=xy[:, 1:] + rng.normal(0, 0.2, (n, t, 2)), gt_valid=rng.random((n, t)) > 0.05)
+
+
+@needs_numba
+@pytest.mark.parametrize("reference", list(frenet.Reference), ids=lambda r: r.value)
+def test_frenet_errors_compiled_equal_numpy(reference: frenet.Reference) -> None:
+    """Route selection (start lanes, forks) and all three projections of frenet_errors, on a roundabout map."""
+    m = _roundabout_map()
+    kw = _roundabout_batch(np.random.default_rng(8), 300)
+    ref, got = _Path.both(frenet_errors, m, reference=reference, **kw)
+    np.testing.assert_array_equal(ref.route_id, got.route_id)
+    np.testing.assert_array_equal(ref.routes.start_lane, got.routes.start_lane)
+    for name in ("pred_sd_m", "gt_sd_m", "err_sd_m", "s0_m"):
+        _assert_same(getattr(ref, name), getattr(got, name), name=name)
+    assert np.isfinite(got.err_sd_m).mean() > 0.5
+
+
+@needs_numba
+def test_nearest_on_lane_compiled_equals_dense() -> None:
+    """The map's lane search (start lanes, guide scores, forks): index, distance and foot s, NaN points too."""
+    m = _roundabout_map()
+    geo = frenet._map_geometry(m)
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-40, 40, (3000, 2))
+    pts[::97] = np.nan
+    for lane, extend in itertools.product(range(m.num_lanes), (False, True)):
+        ref, got = _Path.both(geo.nearest_on_lane, lane, pts, extend_end=extend)
+        for a, b in zip(ref, got):
+            if a.dtype.kind == "f":
+                _assert_same(a, b, atol=0.0)
+            else:
+                np.testing.assert_array_equal(a, b)
+
+
+@needs_numba
+def test_demo_log_batches_compiled_equal_numpy(demo_log: Path) -> None:
+    """The pipeline's first batches of the demo log: identical errors, scenarios and routes on both paths."""
+    from replay.config import ReadConfig
+    from replay.io.log import iter_prediction_batches, read_log
+    from replay.pipeline import align_batch
+    from replay.scenarios import ScenarioMap
+
+    cfg = ReadConfig()
+    contents = read_log(demo_log, cfg)
+    batches = list(itertools.islice(iter_prediction_batches(contents, cfg), 3))
+    assert len(batches) == 3
+    for _, batch in batches:
+        (ref, ref_drop), (got, got_drop) = _Path.both(align_batch, batch, contents, cfg, ScenarioMap())
+        np.testing.assert_array_equal(ref_drop, got_drop)
+        np.testing.assert_array_equal(ref.scenario, got.scenario)
+        np.testing.assert_array_equal(ref.route_id, got.route_id)
+        for name in ("pred_sd_m", "gt_sd_m", "err_sd_m"):
+            _assert_same(getattr(ref, name), getattr(got, name), atol=0.0, name=name)
