@@ -509,11 +509,17 @@ def calibrate_scenarios(
     d2_idx: NDArrayInt,
     alphas: Iterable[float],
     method: Method,
+    units: np.ndarray | None = None,
 ) -> dict[tuple[str, float], Interval]:
     """Calibrate every scenario and the pooled ``all`` at every alpha (Mondrian conformal).
 
     A scenario whose own calibration is ``insufficient_data`` (including an empty one) gets the pooled
     radii, marked ``fallback=True``; it keeps its own status, n1, n2 and n_needed so reports can say so.
+
+    With ``units``, a calibration is also ``insufficient_data`` when the instances that set its conformal
+    rank (D2 for ``copula``, D1 and D2 otherwise) come from fewer independent units than the rank needs
+    (``n_needed_for_rank``): instances of one agent are strongly dependent, so 100 instances of two agents
+    are two observations, not 100, and their radius guarantees nothing.
 
     Args:
         err_sd_m: (N, K, T, 2) signed errors of all instances in Frenet metres.
@@ -524,6 +530,8 @@ def calibrate_scenarios(
         d2_idx: (n2,) indices of the D2 instances; disjoint from d1_idx.
         alphas: Miscoverage levels in (0, 1).
         method: Calibration method.
+        units: (N,) the independent unit of each instance (agent id, or log id across logs), or None to
+            count instances only.
 
     Returns:
         ``{(scenario_name, alpha): Interval}`` with ``"all"`` first, then scenarios in code order.
@@ -564,21 +572,50 @@ def calibrate_scenarios(
         raise CalibrationError("alphas is empty")
     e1, m1, e2, m2 = _check_pair(err[d1], mask[d1], err[d2], mask[d2])
 
+    if units is not None and np.shape(units) != (n_all,):
+        raise CalibrationError(f"units: expected ({n_all},) unit ids, got shape {np.shape(units)}")
+    rank_idx = d2 if method is Method.COPULA else np.concatenate([d1, d2])
+    rank_units = None if units is None else np.unique(np.asarray(units)[rank_idx], return_inverse=True)[1]
+    rank_codes = codes[rank_idx]
+
+    def n_units(code: int | None) -> int | None:
+        if rank_units is None:
+            return None
+        sel = rank_units if code is None else rank_units[rank_codes == code]
+        return int(np.unique(sel).size)
+
     out: dict[tuple[str, float], Interval] = {}
     pooled = _prepare(e1, m1, e2, m2, method)
-    pooled_by_alpha = {a: pooled.interval(a) for a in alpha_list}
+    pooled_units = n_units(None)
+    pooled_by_alpha = {a: _require_units(pooled.interval(a), pooled_units, method) for a in alpha_list}
     for a in alpha_list:
         out[(POOLED_SCENARIO, a)] = pooled_by_alpha[a]
     c1, c2 = codes[d1], codes[d2]
     for code, name in enumerate(names):
         s1, s2 = c1 == code, c2 == code
         prep = _prepare(e1[s1], m1[s1], e2[s2], m2[s2], method)
+        own_units = n_units(code)
         for a in alpha_list:
-            iv = prep.interval(a)
+            iv = _require_units(prep.interval(a), own_units, method)
             if iv.status is CalibrationStatus.INSUFFICIENT_DATA:
                 iv = iv.with_fallback(pooled_by_alpha[a])
             out[(name, a)] = iv
     return out
+
+
+def _require_units(iv: Interval, units: int | None, method: Method) -> Interval:
+    """``iv``, or an infinite ``insufficient_data`` interval when too few independent units set its rank."""
+    if units is None or iv.status is not CalibrationStatus.OK:
+        return iv
+    needed = n_needed_for_rank(iv.alpha)
+    if units >= needed:
+        return iv
+    part = "D2" if method is Method.COPULA else "D1 and D2"
+    return _infinite_interval(
+        iv.method, iv.alpha, iv.q_s_m.shape[0], iv.n1, iv.n2, needed,
+        f"{part} instances come from {units} independent unit(s) (agents or logs) < {needed} needed for "
+        f"alpha={iv.alpha}; record more agents in this scenario or use a larger alpha",
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------

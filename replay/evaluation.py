@@ -228,7 +228,7 @@ def evaluate(
         split = split_groups(inst.group, cfg.cal_fraction, cfg.d1_fraction, rng=rng)
         intervals = calibrate_scenarios(
             inst.err_sd_m, inst.mode_mask, inst.scenario.astype(np.int64), list(SCENARIO_LABELS),
-            split.d1_idx, split.d2_idx, cfg.alphas, cfg.method,
+            split.d1_idx, split.d2_idx, cfg.alphas, cfg.method, units=inst.group,
         )
         groups = lambda idx: tuple(sorted({str(g) for g in inst.group[idx]}))  # noqa: E731
         calibration = CalibrationSet(

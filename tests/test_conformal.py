@@ -370,6 +370,40 @@ def test_calibrate_scenarios_fallback_and_empty():
     assert np.array_equal(empty.q_s_m, pooled.q_s_m)
 
 
+@pytest.mark.parametrize(
+    "method, n_units, alpha, status",
+    [
+        (Method.COPULA, 3, 0.2, CalibrationStatus.INSUFFICIENT_DATA),  # 3 agents < 4 needed at 0.2
+        (Method.COPULA, 4, 0.2, CalibrationStatus.OK),
+        (Method.COPULA, 8, 0.1, CalibrationStatus.INSUFFICIENT_DATA),  # 8 < 9 needed at 0.1
+        (Method.COPULA, 9, 0.1, CalibrationStatus.OK),
+        (Method.BONFERRONI, 4, 0.2, CalibrationStatus.OK),
+    ],
+    ids=["copula-3-units", "copula-4-units", "copula-8-units", "copula-9-units", "bonferroni-4-units"],
+)
+def test_calibration_needs_as_many_independent_units_as_the_rank(method, n_units, alpha, status):
+    # 600 instances: plenty as instances, but D2 holds only n_units agents (units spread round-robin).
+    rng = np.random.default_rng(5)
+    err, mask = synthetic_errors(rng, 600, n_steps=4)
+    d1, d2 = np.arange(300), np.arange(300, 600)
+    units = np.concatenate([np.arange(300) % 50, 100 + np.arange(300) % n_units])
+    scenario = np.zeros(600, dtype=np.int64)
+    out = calibrate_scenarios(err, mask, scenario, ["normal_driving"], d1, d2, [alpha], method, units=units)
+    without = calibrate_scenarios(err, mask, scenario, ["normal_driving"], d1, d2, [alpha], method)
+    assert without[(POOLED_SCENARIO, alpha)].status is CalibrationStatus.OK
+    for key in ((POOLED_SCENARIO, alpha), ("normal_driving", alpha)):
+        iv = out[key]
+        if method is Method.BONFERRONI:  # its rank is set by D1 and D2 together: 54 units
+            assert iv.status is CalibrationStatus.OK
+            continue
+        assert iv.status is status, key
+        if status is CalibrationStatus.INSUFFICIENT_DATA:
+            assert iv.n_needed == n_needed_for_rank(alpha)
+            assert f"from {n_units} independent unit(s)" in iv.detail and np.isinf(iv.q_s_m).all()
+        else:
+            assert iv == without[key]
+
+
 def test_pooled_name_matches_model():
     from replay.model import POOLED_LABEL
 
