@@ -103,7 +103,10 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
     map_msgs: list[native.RawMessage] = []
     aw_map: tuple[str, bytes] | None = None
     tag_msgs: list[native.RawMessage] = []
-    for schema, ch, msg in iter_messages(path, list(small), report):
+    # File order: bounded memory and no log-time merge of chunks; tracks are sorted when built, and the map
+    # kept is the one with the latest log time.
+    aw_map_time = -1
+    for schema, ch, msg in iter_messages(path, list(small), report, log_time_order=False):
         info = small[ch.topic]
         if info.convention == autoware.CONVENTION:
             dec = decoders.get(schema, ch)
@@ -111,7 +114,8 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
                 aw_tracks.add_objects(dec.objects(msg.data, msg.log_time), dec.labels, msg.log_time)
             elif dec.kind == autoware.KIND_ODOMETRY:
                 aw_tracks.add_ego(dec.odometry(msg.data, msg.log_time), msg.log_time)
-            elif dec.kind == autoware.KIND_MAP:
+            elif dec.kind == autoware.KIND_MAP and msg.log_time >= aw_map_time:
+                aw_map_time = msg.log_time
                 aw_map = (ch.topic, dec.map_bytes(msg.data, msg.log_time)[1])
             continue
         raw = native.RawMessage(ch.topic, msg.log_time, msg.data)
@@ -148,7 +152,7 @@ def _load_map(
 ) -> LaneMap | None:
     """The log's map (native, else the lanelet2 binary), else ``--map FILE.osm``; None without either."""
     if map_msgs:
-        return native.decode_lane_map(map_msgs[-1])
+        return native.decode_lane_map(max(map_msgs, key=lambda m: m.log_time_ns))
     failure = ""
     if aw_map is not None:
         topic, data = aw_map
