@@ -518,3 +518,35 @@ def test_main_job_on_the_autoware_recording(shared_data: Path, tmp_path: Path, c
     assert proc.returncode == 0 and "1 file verified" in proc.stdout + proc.stderr
     proc = subprocess.run([str(rerun), "mcap", "check", str(paths[0])], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "/uq/intervals" in proc.stdout and "/perception/object_recognition/objects" in proc.stdout
+
+
+# ----------------------------------------------------------------------------------------------- the map fallbacks
+
+
+@pytest.mark.shared_data
+def test_map_file_stands_in_when_the_log_map_is_not_selected(shared_data: Path) -> None:
+    log = shared_data / "autoware" / "av2_0a1e6f0a_autoware.mcap"
+    osm = shared_data / "lanelet2" / "intersection_lanelet2_map.osm"
+    cfg = ReadConfig(topics=TopicMap.parse(["map=/no/such/map"]), map_file=osm)
+    contents = read_log(log, cfg)
+    assert contents.lane_map is not None and contents.lane_map.num_lanes == 58  # the .osm's, not the log's 34
+    assert any(w.startswith(f"--map {osm}: ") and "regulatory element" in w for w in contents.warnings)
+
+
+@pytest.mark.shared_data
+def test_a_failing_binary_map_falls_back_to_map_file_or_warns(shared_data: Path, monkeypatch) -> None:
+    from replay.errors import InputError
+    from replay.io import lanelet
+
+    def broken(data: bytes, source: str = "") -> None:
+        raise InputError(f"{source}: lanelet2 could not read the binary map")
+
+    monkeypatch.setattr(lanelet, "load_bin_map", broken)
+    log = shared_data / "autoware" / "av2_0a1e6f0a_autoware.mcap"
+    without = read_log(log, ReadConfig())
+    assert without.lane_map is None
+    (warning,) = [w for w in without.warnings if "was not loaded" in w]
+    assert "/map/vector_map" in warning and "could not read the binary map" in warning and "--map FILE.osm" in warning
+    osm = shared_data / "lanelet2" / "intersection_lanelet2_map.osm"
+    with_file = read_log(log, ReadConfig(map_file=osm))
+    assert with_file.lane_map is not None and with_file.lane_map.num_lanes == 58

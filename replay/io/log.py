@@ -157,26 +157,39 @@ def _load_map(
     if aw_map is not None:
         topic, data = aw_map
         try:
-            from replay.io.lanelet import lane_map_from_bin
+            from replay.io.lanelet import load_bin_map
         except ImportError as exc:
             failure = f"lanelet2 map support is not available ({exc})"
         else:
             try:
-                return lane_map_from_bin(data)
+                lane_map, notes = load_bin_map(data, source=f"{topic} in {path}")
             except Exception as exc:  # noqa: BLE001 - any failure of the binary map falls back to --map or no map
                 failure = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            else:
+                _warn_notes(report, f"{path}: map on {topic}", notes)
+                return lane_map
     if cfg.map_file is not None:
         try:
-            from replay.io.lanelet import lane_map_from_osm
+            from replay.io.lanelet import load_osm_map
         except ImportError as exc:
             raise InputError(f"--map {cfg.map_file}: lanelet2 map support is not available ({exc})") from None
-        return lane_map_from_osm(cfg.map_file)
+        lane_map, notes = load_osm_map(cfg.map_file)
+        _warn_notes(report, f"--map {cfg.map_file}", notes)
+        return lane_map
     if failure:
         report.warn(
             f"{path}: the map on topic {aw_map[0]} was not loaded ({failure}); going on without a map; "
             "give the map with --map FILE.osm"
         )
     return None
+
+
+def _warn_notes(report: ReadReport, where: str, notes: list[str], shown: int = 3) -> None:
+    """The map loader's notes as warnings naming the map; a long list is cut to its first lines and a count."""
+    for note in notes[:shown]:
+        report.warn(f"{where}: {note}")
+    if len(notes) > shown:
+        report.warn(f"{where}: {len(notes) - shown} more such notes")
 
 
 def _merge_tracks(a: Tracks, b: Tracks | None) -> Tracks:
