@@ -57,7 +57,7 @@ ORIGINAL_METADATA = ("drive", {"vehicle": "test-car", "weather": "dry"})
 
 
 def noisy_messages(
-    n_agents: int = 16, duration_ms: int = 30_000, steps: int = 10, lateral_sd_m_per_s: float = 2.0, seed: int = 0
+    n_agents: int = 48, duration_ms: int = 10_000, steps: int = 10, lateral_sd_m_per_s: float = 2.0, seed: int = 0
 ) -> list[tuple[str, str, int, bytes]]:
     """A native log whose predictor errs randomly, so calibration has enough distinct scores to be finite.
 

@@ -74,7 +74,7 @@ def ring_map(n_arcs: int = 8) -> LaneMap:
 
 
 def ring_messages(
-    n_agents: int = 24, duration_ms: int = 80_000, steps: int = 20, step_s: float = 0.25, seed: int = 0
+    n_agents: int = 48, duration_ms: int = 40_000, steps: int = 20, step_s: float = 0.25, seed: int = 0
 ) -> list[tuple[str, str, int, bytes]]:
     """Native messages of the ring drive: tracks at 10 Hz, predictions of ``ringnet@v1`` at 2 Hz."""
     rng = np.random.default_rng(seed)
