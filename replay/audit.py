@@ -40,6 +40,7 @@ import enum
 import math
 import tempfile
 import time
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -58,6 +59,7 @@ from replay.audit_stats import (
     critical_time_from_radii,
     prepare_copula,
     ratio_means,
+    ratio_means_se,
     stratified_unit_weights,
     symmetric_intervals,
     unit_sums,
@@ -314,13 +316,17 @@ def _family_confidence(opts: AuditOptions) -> float:
     return opts.confidence
 
 
-def _apply(comps: list[_Comparison], diff_star: np.ndarray, opts: AuditOptions, family: str) -> Intervals:
-    """Intervals and verdicts for one family of comparisons (diff_star (R, M), M = len(comps))."""
+def _apply(comps: list[_Comparison], diff_star: np.ndarray, opts: AuditOptions, family: str,
+           se: np.ndarray | None = None, se_star: np.ndarray | None = None) -> Intervals:
+    """Intervals and verdicts for one family of comparisons (diff_star (R, M), M = len(comps)).
+
+    With standard errors (``se`` (M,), ``se_star`` (R, M)) the intervals are studentised.
+    """
     with np.errstate(invalid="ignore"):
         diff = np.array([float(c.candidate) - float(c.baseline) for c in comps])
     suff = np.array([c.sufficient for c in comps], bool)
     ds = np.where(suff[None, :], diff_star, np.nan)
-    iv = symmetric_intervals(np.where(suff, diff, np.nan), ds, _family_confidence(opts), opts.multiplicity)
+    iv = symmetric_intervals(np.where(suff, diff, np.nan), ds, _family_confidence(opts), opts.multiplicity, se, se_star)
     for j, c in enumerate(comps):
         c.diff, c.lo, c.hi, c.family = float(diff[j]), float(iv.lo[j]), float(iv.hi[j]), family
         if c.sufficient and not iv.valid[j]:
@@ -373,6 +379,8 @@ def compare_releases(
     side_unit[unit] = side_inst
     rng = np.random.default_rng(opts.boot_seed)
     w = stratified_unit_weights(side_unit, opts.resamples, rng)
+    # Point metrics use every instance whatever its side of the split: resampled over all units at once.
+    w_point = stratified_unit_weights(np.zeros(n_units, np.int64), opts.resamples, rng)
     ones = np.ones((1, n_units))
     sel = _selection(a.scenario)  # (N, S)
     comps: list[_Comparison] = []
@@ -383,10 +391,13 @@ def compare_releases(
     units_per = (counts > 0).sum(axis=0)
     sa = unit_sums(unit, n_units, sel[:, :, None] * va[:, None, :])  # (U, S, 3)
     sb = unit_sums(unit, n_units, sel[:, :, None] * vb[:, None, :])
-    point_star, points = [], {"a": {}, "b": {}}
+    point_star, point_se, point_se_star, points = [], [], [], {"a": {}, "b": {}}
     for m_i, metric in enumerate(POINT_METRICS):
         ma, mb = ratio_means(ones, sa[..., m_i], counts)[0], ratio_means(ones, sb[..., m_i], counts)[0]
-        point_star.append(ratio_means(w, sb[..., m_i], counts) - ratio_means(w, sa[..., m_i], counts))
+        d_star, se_star = ratio_means_se(w_point, sb[..., m_i] - sa[..., m_i], counts)  # paired: one ratio
+        point_star.append(d_star)
+        point_se_star.append(se_star)
+        point_se.append(ratio_means_se(ones, sb[..., m_i] - sa[..., m_i], counts)[1][0])
         for j, lbl in enumerate(ALL_LABELS):
             points["a"].setdefault(lbl, {})[metric] = ma[j]
             points["b"].setdefault(lbl, {})[metric] = mb[j]
@@ -396,7 +407,8 @@ def compare_releases(
     for j, lbl in enumerate(ALL_LABELS):
         points["a"][lbl]["n"] = points["b"][lbl]["n"] = int(sel[:, j].sum())
     point_comps = list(comps)
-    iv_point = _apply(point_comps, np.concatenate(point_star, axis=1), opts, "point")
+    iv_point = _apply(point_comps, np.concatenate(point_star, axis=1), opts, "point",
+                      np.concatenate(point_se), np.concatenate(point_se_star, axis=1))
 
     # Coverage: held-out units, radii fixed.
     test = side_inst == 2
@@ -407,7 +419,8 @@ def compare_releases(
     cb = unit_sums(unit, n_units, (cov_b & tsel).astype(float)).reshape(n_units, -1)
     cov_obs_a, cov_obs_b = ratio_means(ones, ca, tcount)[0], ratio_means(ones, cb, tcount)[0]
     star_a, star_b = ratio_means(w, ca, tcount), ratio_means(w, cb, tcount)
-    with np.errstate(invalid="ignore"):
+    with warnings.catch_warnings():  # all-NaN columns (a label without test units) give NaN, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
         se_a, se_b = np.nanstd(star_a, axis=0), np.nanstd(star_b, axis=0)
     test_units = (tcount > 0).sum(axis=0)
     cov_meta = []
@@ -417,10 +430,14 @@ def compare_releases(
             pooled = lambda ev, iv: ev.calibration.interval(POOLED_LABEL, alpha) if iv.fallback else iv  # noqa: E731
             cov_meta.append((pooled(ev_a, ia).n2, pooled(ev_b, ib).n2, ia, ib))
     m_cov = len(cov_meta)
-    shortfall_level = 1.0 - (1.0 - _family_confidence(opts)) / (m_cov if opts.multiplicity is Multiplicity.SIMULTANEOUS else 1)
+    # Two one-sided tests per comparison (candidate short: fail; only the baseline short: better), so each
+    # gets half the comparison's level (Bonferroni), and a simultaneous family splits it over its comparisons.
+    n_tests = 2 * (m_cov if opts.multiplicity is Multiplicity.SIMULTANEOUS else 1)
+    shortfall_level = 1.0 - (1.0 - _family_confidence(opts)) / n_tests
     alpha_vec = np.tile(np.array(alphas), len(ALL_LABELS))
-    fail_a, z_a = coverage_shortfall(cov_obs_a, se_a, alpha_vec, np.array([m[0] for m in cov_meta]), shortfall_level)
-    fail_b, z_b = coverage_shortfall(cov_obs_b, se_b, alpha_vec, np.array([m[1] for m in cov_meta]), shortfall_level)
+    n_test_inst = tcount.sum(axis=0)
+    fail_a, z_a = coverage_shortfall(cov_obs_a, se_a, alpha_vec, np.array([m[0] for m in cov_meta]), shortfall_level, n_test_inst)
+    fail_b, z_b = coverage_shortfall(cov_obs_b, se_b, alpha_vec, np.array([m[1] for m in cov_meta]), shortfall_level, n_test_inst)
     cov_comps = []
     for idx, (lbl, alpha) in enumerate((lbl, alpha) for lbl in ALL_LABELS for alpha in alphas):
         _, _, ia, ib = cov_meta[idx]
@@ -431,7 +448,8 @@ def compare_releases(
         note = "" if ok else (f"{n_u} test units < {MIN_UNITS}" if n_u < MIN_UNITS else "infinite interval (insufficient calibration data)"
                               if not finite else "pooled fallback radii (too little data in the class): coverage not guaranteed, not judged")
         cov_comps.append(_Comparison("coverage", lbl, alpha, cov_obs_a[idx], cov_obs_b[idx], False, n_u, ok, note))
-    _apply(cov_comps, star_b - star_a, opts, "coverage")
+    cov_d_star, cov_se_star = ratio_means_se(w, cb - ca, tcount)
+    _apply(cov_comps, cov_d_star, opts, "coverage", ratio_means_se(ones, cb - ca, tcount)[1][0], cov_se_star)
     for idx, c in enumerate(cov_comps):
         if not c.sufficient:
             c.verdict = Verdict.INSUFFICIENT_DATA
@@ -500,9 +518,11 @@ def _calibration_family(a, b, ev_a, ev_b, unit, w, side_inst, alphas, opts, step
                 q_obs_b = ib.q_s_m if c_i == 0 else ib.q_d_m
                 raw_obs = critical_time_from_radii(q_obs_b, c_risk, risk.r, step_s) - critical_time_from_radii(q_obs_a, c_risk, risk.r, step_s)
                 raw_star = critical_time_from_radii(qb[..., c_i], c_risk, risk.r, step_s) - critical_time_from_radii(qa[..., c_i], c_risk, risk.r, step_s)
-                finite_res = np.all(np.isfinite(qa[..., c_i]), axis=1) & np.all(np.isfinite(qb[..., c_i]), axis=1)
+                # An infinite radius (a resampled calibration without enough data) is a well-defined width for
+                # the critical time: unreliable at once (risk 1), so such resamples count, at critical time 0,
+                # instead of making the interval unbounded; the area has no such value and stays unbounded.
                 comps.append(_Comparison(metric, lbl, alpha, fit_a, fit_b, False, n_u, not base_note, base_note))
-                stars.append(np.where(finite_res, (fit_b - fit_a) + raw_star - raw_obs, np.nan))
+                stars.append((fit_b - fit_a) + raw_star - raw_obs)
     return comps, np.stack(stars, axis=1), note_all
 
 

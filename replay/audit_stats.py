@@ -3,41 +3,52 @@
 Pure numpy; no I/O. The independent units are agents (one log) or logs (several logs): predictions of one
 agent at nearby t0 are strongly correlated, so resampling instances would give intervals far too narrow.
 
-Resampling. One matrix of unit weights ``W (R, U)`` serves every metric, so baseline and candidate are
-always resampled together (paired) and all comparisons see the same draws. The draw is stratified by the
-side of the calibration split (D1, D2, test): each resample draws, within each side, as many units as the
-side has, with replacement. Weights are counts (``np.bincount`` of the draws), and every statistic is a
-matrix product of ``W`` with per-unit sums: no Python loop over resamples for the point metrics.
+Resampling. Unit weights ``W (R, U)`` are counts (``np.bincount`` of the draws), and every statistic is a
+matrix product of ``W`` with per-unit sums: no Python loop over resamples for the point metrics. Baseline and
+candidate are always resampled together (paired). The calibration-dependent metrics and coverage use one
+matrix stratified by the side of the calibration split (D1, D2, test): each resample draws, within each side,
+as many units as the side has, with replacement. The point metrics use every instance whatever its side, so
+they get their own matrix over all units at once.
 
 * Point metrics (minADE, minFDE, miss rate) need no calibration: every paired instance is used, and a mean
-  per scenario is the ratio ``(W @ sums) / (W @ counts)`` (a cluster bootstrap of a ratio estimator).
+  per scenario is the ratio ``(W @ sums) / (W @ counts)`` (a cluster bootstrap of a ratio estimator), with
+  its linearised cluster standard error per resample (:func:`ratio_means_se`) for a studentised interval.
 * Joint coverage is measured on the held-out units with the calibrated radii kept fixed: the test units are
-  resampled. The calibration draw also moves coverage, so a shortfall test adds the exact finite-sample
-  spread of split-conformal coverage given the calibration, ``Beta(k, n2 + 1 - k)`` with
-  ``k = ceil((1 - alpha)(n2 + 1))`` (its variance), to the bootstrap variance (see :func:`coverage_shortfall`).
+  resampled. The calibration draw also moves coverage, so a shortfall test adds the finite-sample spread of
+  split-conformal coverage given the calibration, ``Beta(k, n2 + 1 - k)`` with
+  ``k = ceil((1 - alpha)(n2 + 1))`` (its variance, with ``n2`` shrunk by the design effect of the clustered
+  scores), to the bootstrap variance (see :func:`coverage_shortfall`).
 * Box area and critical times depend only on the calibration. They are recomputed per resample by a
   *weighted* CopulaCPTS (:func:`weighted_copula_radii`): D1 and D2 units get the resample's weights, the
   marginal CDFs and the conformal rank become weighted, and the radii are read off again, all vectorised over
   resamples. With unit weights it reproduces ``replay.conformal.calibrate`` exactly (tested). Refitting the
   reliability models per resample (seconds each) is not affordable, so the critical time of a resample is
-  read from its raw radii (the risk of ``q_t`` instead of the fitted ``RM(MAE_t)``), and the interval on the
-  fitted critical-time difference is the fitted difference plus the bootstrap deviations of the raw one (a
-  shift, "basic" bootstrap). The raw curve is noisier than the fitted one, so this errs on the wide side.
-  Only the first ``R_cal`` rows of ``W`` are used for these (:data:`DEFAULT_CAL_RESAMPLES`).
+  read from its raw radii (the risk of ``q_t`` instead of the fitted ``RM(MAE_t)``; an infinite radius has
+  risk 1), and the interval on the fitted critical-time difference is the fitted difference plus the
+  bootstrap deviations of the raw one (a shift, "basic" bootstrap). The raw curve is noisier than the fitted
+  one, so this errs on the wide side. Only the first ``R_cal`` rows of ``W`` are used for these
+  (:data:`DEFAULT_CAL_RESAMPLES`).
 
 Intervals. For each comparison j the interval is symmetric around the observed difference ``d_j``,
-``d_j ± h_j``, ``h_j`` a quantile of the bootstrap deviations ``|d*_j - d_j|`` (:func:`symmetric_intervals`).
-Per comparison the quantile is at ``confidence``. Simultaneous (the default, for a gate): one adjusted level
-for a whole family, so that all its intervals hold together with probability ``confidence`` under the
-bootstrap (min-p over the family's resamples; it accounts for the correlation between comparisons, unlike
-Bonferroni). Families with different resampling schemes are combined by splitting ``1 - confidence`` evenly
-between them. The level each single comparison then effectively has is reported.
+``d_j ± h_j``, ``h_j`` a quantile of the bootstrap deviations ``|d*_j - d_j|`` (:func:`symmetric_intervals`),
+studentised (``|d*_j - d_j| / se*_j``, times ``se_j``) where a standard error exists: the point metrics and
+the coverage differences. Per comparison the quantile is at ``confidence``. Simultaneous (the default, for a
+gate): one adjusted level for a whole family, so that all its intervals hold together with probability
+``confidence`` under the bootstrap (min-p over the family's resamples; it accounts for the correlation
+between comparisons, unlike Bonferroni). Families with different resampling schemes are combined by
+splitting ``1 - confidence`` evenly between them. The level each single comparison then effectively has is
+reported.
+
+A/A check. ``benchmarks/aa_rate.py`` measures the false-difference rate of whole audits over repeated
+simulated drives (a drive against a copy with other predictor noise); ``tests/test_audit_stats.py`` pins the
+per-comparison rate of the interval construction on synthetic clustered data.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+import warnings
 from dataclasses import dataclass
 from fractions import Fraction
 
@@ -57,6 +68,7 @@ __all__ = [
     "critical_time_from_radii",
     "prepare_copula",
     "ratio_means",
+    "ratio_means_se",
     "stratified_unit_weights",
     "unit_sums",
     "symmetric_intervals",
@@ -163,6 +175,41 @@ def ratio_means(weights: NDArrayFloat, sums: NDArrayFloat, counts: NDArrayFloat)
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
 
+def ratio_means_se(weights: NDArrayFloat, sums: NDArrayFloat, counts: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Weighted ratio means and their linearised (delta-method) cluster standard errors, per resample.
+
+    For unit weights ``w``, the mean ``r = Σ w s / Σ w c`` has the plug-in variance
+    ``Σ_u w_u (s_u - r c_u)² / (Σ w c)²`` (units independent, the sandwich variance of a ratio estimator).
+    Expanded, ``Σ w (s - r c)² = W @ s² - 2 r W @ (s c) + r² W @ c²``: three more matrix products, so
+    every resample gets its own standard error at the cost of a mean (the studentised bootstrap needs it).
+    A paired difference of two ratio means over the same instances is one ratio: pass
+    ``sums_b - sums_a``.
+
+    Args:
+        weights: (R, U) unit weights.
+        sums: (U, S) per-unit sums; counts: (U, S) per-unit instance counts.
+
+    Returns:
+        (R, S) means (NaN where a resample holds no instance) and (R, S) standard errors.
+
+    Examples:
+        >>> m, se = ratio_means_se(np.ones((1, 4)), np.array([[1.0], [2.0], [3.0], [6.0]]), np.ones((4, 1)))
+        >>> m.tolist(), bool(np.isclose(se[0, 0], np.std([1, 2, 3, 6]) / 2))
+        ([[3.0]], True)
+    """
+    s = np.asarray(sums, dtype=np.float64)
+    c = np.asarray(counts, dtype=np.float64)
+    r = ratio_means(weights, s, c)
+    den = weights @ c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ss = weights @ (s * s) - 2.0 * r * (weights @ (s * c)) + r * r * (weights @ (c * c))
+        # Cancellation can leave a tiny negative (or a tiny positive where the exact value is 0).
+        scale = weights @ (s * s) + 1e-300
+        ss = np.where(ss > 1e-12 * scale, ss, 0.0)
+        se = np.where(den > 0, np.sqrt(ss) / np.where(den > 0, den, 1.0), np.nan)
+    return r, se
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Intervals and verdicts
 # ----------------------------------------------------------------------------------------------------------
@@ -177,7 +224,7 @@ class Intervals:
         lo, hi: (M,) interval bounds (NaN where not ``valid``).
         se: (M,) bootstrap standard deviations.
         valid: (M,) enough finite resamples for an interval.
-        critical: unused (NaN); kept for a studentised variant.
+        critical: unused (NaN).
         per_comparison_level: the bootstrap level of each single interval (``confidence`` per comparison,
             the adjusted ``λ`` when simultaneous).
     """
@@ -192,26 +239,43 @@ class Intervals:
 
 
 def symmetric_intervals(
-    diff: NDArrayFloat, diff_star: NDArrayFloat, confidence: float, multiplicity: Multiplicity
+    diff: NDArrayFloat,
+    diff_star: NDArrayFloat,
+    confidence: float,
+    multiplicity: Multiplicity,
+    se: NDArrayFloat | None = None,
+    se_star: NDArrayFloat | None = None,
 ) -> Intervals:
     """Symmetric bootstrap intervals ``d ± h`` on M differences, per comparison or simultaneous.
 
     ``h_j`` is a quantile of the bootstrap deviations ``|d*_j - d_j|`` (a resample where the metric is
-    undefined or infinite counts as an infinite deviation, so an interval can be unbounded). Per comparison
+    undefined or infinite counts as an infinite deviation, so an interval can be unbounded). Studentised
+    (symmetric bootstrap-t) when standard errors are given: the deviations are ``|d*_j - d_j| / se*_j`` and
+    ``h_j = se_j`` times their quantile. The plain (percentile-type) form is first-order accurate: with a
+    few dozen clusters and heavy-tailed metrics it under-covers (the bootstrap spread of a mean is biased low
+    by ``(n - 1) / n`` and misses the extra spread of the studentised statistic, the ``t`` against ``z``
+    gap); the studentised form corrects both, because each resample's deviation is scaled by that resample's
+    own standard error (Hall 1992, the symmetric percentile-t interval, coverage error ``O(n^-2)``). A
+    resample with ``se* = 0`` has deviation 0 when ``d* = d``, else infinite. Per comparison
     the quantile is at ``confidence``. Simultaneous: at one level ``λ`` for the whole family, chosen so that in
     a ``confidence`` share of the resamples *every* deviation lies within its interval: ``λ`` is the
     ``confidence`` quantile over resamples of ``max_j F_j(|d*_j - d_j|)``, ``F_j`` the empirical CDF of the
     deviations of comparison j (the bootstrap min-p adjustment of Westfall and Young). Rank-based, so heavy
     tails (box areas), discrete metrics (critical times) and infinite resamples need no standard error.
     ``λ`` is the per-comparison level each interval effectively has. Comparisons whose deviations are all
-    equal (for example an A/A audit of identical releases), and those infinite in more than ``1 - confidence``
-    of the resamples (unbounded at any level), are left out of the maximum.
+    equal (for example an A/A audit of identical releases) are left out of the maximum. Infinite resamples:
+    a resample where a member of the family is infinite breaks the joint event, so the family keeps the
+    comparisons with the fewest infinite resamples while those resamples together stay within half the
+    error budget, ``(1 - confidence) / 2`` (:func:`_jointly_bounded`); the others are reported unbounded
+    (no verdict), which keeps the family-wise level and lets the finite ones be decided.
 
     Args:
         diff: (M,) observed differences.
         diff_star: (R, M) resampled differences (NaN or inf where undefined in a resample).
         confidence: the level, in (0, 1): of each interval, or of the whole family (simultaneous).
         multiplicity: per comparison, or simultaneous.
+        se: (M,) standard errors of the observed differences (with ``se_star``: studentised).
+        se_star: (R, M) standard errors of the resampled differences, each from its own resample.
 
     Returns:
         The intervals; ``valid`` is False where the observed difference or the interval is not finite.
@@ -229,28 +293,65 @@ def symmetric_intervals(
     ds = np.asarray(diff_star, dtype=np.float64)
     r, m = ds.shape
     finite = np.isfinite(ds)
-    with np.errstate(invalid="ignore"):
-        se = np.nanstd(np.where(finite, ds, np.nan), axis=0) if r else np.full(m, np.nan)
+    studentised = se is not None and se_star is not None
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: NaN, not a warning
+        boot_sd = np.nanstd(np.where(finite, ds, np.nan), axis=0) if r > 1 else np.full(m, np.nan)
         dev = np.where(finite, np.abs(ds - d[None, :]), np.inf)
-    usable = np.isfinite(d)
+        if studentised:
+            s_star = np.asarray(se_star, dtype=np.float64)
+            dev = np.where(dev == 0.0, 0.0, np.where(np.isfinite(s_star) & (s_star > 0), dev / s_star, np.inf))
+    usable = np.isfinite(d) & (np.isfinite(np.asarray(se, dtype=np.float64)) if studentised else True)
     level = float(confidence)
     if multiplicity is Multiplicity.SIMULTANEOUS:
         # Left out of the family's maximum: comparisons that cannot be bounded at any level >= confidence
         # (too many infinite resamples; reported unbounded) and those without spread.
-        bounded = np.isinf(dev).mean(axis=0) <= 1.0 - confidence if r else usable
-        spread = usable & bounded & (dev.max(axis=0, initial=-np.inf) > dev.min(axis=0, initial=np.inf)) if r else usable & False
+        spread = usable & (dev.max(axis=0, initial=-np.inf) > dev.min(axis=0, initial=np.inf)) if r else usable & False
+        spread &= _jointly_bounded(np.isinf(dev), spread, (1.0 - confidence) / 2.0)
         if spread.any():
             cdf = _count_leq(dev[:, spread], dev[:, spread]) / r  # (R, M') F_j at each resample's deviation
             level = float(np.quantile(cdf.max(axis=1), confidence, method="higher"))
         else:
             level = 1.0
     half = np.full(m, np.nan)
+    if multiplicity is Multiplicity.SIMULTANEOUS and r:
+        # Left out of the family (they could break its joint level), so reported unbounded: never a verdict.
+        usable &= spread | (dev.max(axis=0, initial=-np.inf) <= dev.min(axis=0, initial=np.inf))
     if r and usable.any():
         half[usable] = np.quantile(dev[:, usable], level, axis=0, method="higher")
+        if studentised:
+            with np.errstate(invalid="ignore"):
+                half[usable] = np.where(half[usable] == 0.0, 0.0, half[usable] * np.asarray(se, dtype=np.float64)[usable])
     valid = usable & np.isfinite(half)
     lo = np.where(valid, d - half, np.nan)
     hi = np.where(valid, d + half, np.nan)
-    return Intervals(d, lo, hi, se, valid, float("nan"), level)
+    return Intervals(d, lo, hi, boot_sd, valid, float("nan"), level)
+
+
+def _jointly_bounded(infinite: NDArrayBool, candidates: NDArrayBool, budget: float) -> NDArrayBool:
+    """The candidates kept in a simultaneous family: fewest infinite resamples first, while their union fits.
+
+    Args:
+        infinite: (R, M) the resample's deviation is infinite.
+        candidates: (M,) comparisons that could join.
+        budget: the largest share of resamples in which any kept comparison may be infinite.
+
+    Returns:
+        (M,) kept (a subset of ``candidates``; every one without an infinite resample is kept).
+
+    Examples:
+        >>> inf = np.zeros((100, 3), bool); inf[:2, 1] = True; inf[2:30, 2] = True
+        >>> _jointly_bounded(inf, np.ones(3, bool), 0.025).tolist()
+        [True, True, False]
+    """
+    keep = np.zeros(infinite.shape[1], bool)
+    idx = np.flatnonzero(candidates)
+    if idx.size == 0 or infinite.shape[0] == 0:
+        return keep
+    order = idx[np.argsort(infinite[:, idx].mean(axis=0), kind="stable")]
+    union = np.logical_or.accumulate(infinite[:, order], axis=1).mean(axis=0)  # share after adding each
+    keep[order[union <= budget]] = True
+    return keep
 
 
 def verdict(lo: float, hi: float, lower_is_better: bool, sufficient: bool = True) -> Verdict:
@@ -270,7 +371,12 @@ def verdict(lo: float, hi: float, lower_is_better: bool, sufficient: bool = True
 
 
 def coverage_shortfall(
-    coverage: NDArrayFloat, se_boot: NDArrayFloat, alpha: NDArrayFloat, n2: NDArrayInt, level: float
+    coverage: NDArrayFloat,
+    se_boot: NDArrayFloat,
+    alpha: NDArrayFloat,
+    n2: NDArrayInt,
+    level: float,
+    n_test: NDArrayInt | None = None,
 ) -> tuple[NDArrayBool, NDArrayFloat]:
     """Is held-out joint coverage significantly below ``1 - alpha``? (one-sided, at ``level``)
 
@@ -280,12 +386,19 @@ def coverage_shortfall(
     to the bootstrap variance of the measured coverage (test units resampled, radii fixed):
     ``z = (coverage - (1 - alpha)) / sqrt(se_boot² + var_beta)``; a shortfall is ``z < -Φ⁻¹(level)``.
 
+    Clustered calibration. The ``n2`` scores are instances of fewer agents, correlated within an agent, so
+    the conformal quantile varies as if there were fewer: the Beta variance is computed with
+    ``n2 / deff``. The design effect ``deff`` is measured on the test units, which are exchangeable with the
+    D2 units: the cluster-bootstrap variance of the coverage over the binomial one,
+    ``deff = se_boot² n_test / (c (1 - c))``, clipped to ``[1, n2]`` (1 where ``c`` is 0 or 1).
+
     Args:
         coverage: (M,) measured joint coverage.
         se_boot: (M,) its bootstrap standard deviation.
         alpha: (M,) miscoverage levels.
         n2: (M,) D2 sizes of the calibrations (the copula's conformal sample).
         level: one-sided confidence, e.g. 0.95.
+        n_test: (M,) test instances the coverage is measured on; None: no design effect (``deff = 1``).
 
     Returns:
         (M,) shortfall flags, and (M,) z statistics.
@@ -295,14 +408,28 @@ def coverage_shortfall(
         ...                              np.array([1000, 1000]), 0.95)
         >>> fail.tolist(), np.round(z, 1).tolist()
         ([True, False], [-7.3, -1.5])
+        >>> # 400 clustered test instances: bootstrap sd 0.03, binomial sd 0.0173, so deff 3 and n2 / 3
+        >>> fail, z = coverage_shortfall(np.array([0.86]), np.array([0.03]), np.array([0.1]), np.array([1000]), 0.95,
+        ...                              np.array([400]))
+        >>> fail.tolist(), np.round(z, 2).tolist()
+        ([False], [-1.17])
     """
     cov = np.asarray(coverage, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
+    sb = np.asarray(se_boot, dtype=np.float64)
     n = np.asarray(n2, dtype=np.float64)
+    if n_test is not None:
+        nt = np.asarray(n_test, dtype=np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            deff = sb**2 * nt / (cov * (1.0 - cov))
+        deff = np.clip(np.where(np.isfinite(deff), deff, 1.0), 1.0, np.maximum(n, 1.0))
+        n = n / deff
     k = np.ceil((1.0 - a) * (n + 1.0) - 1e-9)
     with np.errstate(invalid="ignore", divide="ignore"):
+        # Beta(k, n + 1 - k); with an effective n that is not an integer, k is too (the variance is smooth in it).
+        k = np.where(n_test is None, k, (1.0 - a) * (n + 1.0))
         var_beta = np.where(n + 1 - k > 0, k * (n + 1 - k) / ((n + 1) ** 2 * (n + 2)), 0.0)
-        z = (cov - (1.0 - a)) / np.sqrt(np.asarray(se_boot, dtype=np.float64) ** 2 + var_beta)
+        z = (cov - (1.0 - a)) / np.sqrt(sb**2 + var_beta)
     z = np.where(np.isfinite(z), z, np.where(cov >= 1.0 - a, np.inf, -np.inf))
     return z < -norm.ppf(level), z
 

@@ -119,24 +119,53 @@ def test_simulator_predictor_seed_keeps_the_drive(short_drives):
     assert (pa.t0_ns == pb.t0_ns).all() and not (pa.xy_m == pb.xy_m).all()
 
 
-@pytest.mark.slow
-def test_aa_false_difference_rate_over_seeds(tmp_path):
-    """A/A copies (same drive, other predictor noise) over 8 drives: false differences near the nominal level."""
+def _aa_audit(seed: int, duration_s: float, tmp: Path, multiplicity: str, resamples: int, cal_resamples: int) -> dict:
+    """Audit v1 of a simulated drive against v1 of its copy with other predictor noise (an A/A pair)."""
     from replay.audit import AuditOptions, _labels, compare_releases, load_audit_inputs
 
-    per, fam = [], []
-    for seed in range(200, 208):
-        a, b = tmp_path / f"a{seed}.mcap", tmp_path / f"b{seed}.mcap"
-        write_native_log(a, simulate(SimConfig(seed=seed, duration_s=90.0)))
-        write_native_log(b, simulate(SimConfig(seed=seed, duration_s=90.0, predictor_seed=1)))
-        for mode, acc in (("per-comparison", per), ("simultaneous", fam)):
-            opts = AuditOptions(baseline_logs=(a,), candidate_logs=(b,), baseline="simnet@v1", candidate="simnet@v1",
-                                resamples=1000, cal_resamples=200, boot_seed=seed, multiplicity=mode)
-            loaded = load_audit_inputs(opts, tmp_path)
-            doc = compare_releases(*_labels("simnet@v1", "simnet@v1"), loaded.step_s, loaded.paired, opts).result
-            decided = [c for c in doc["comparisons"] if c["verdict"] != "insufficient_data"]
-            acc.append((sum(c["verdict"] != "no_change" for c in decided), len(decided)))
-    rate = sum(f for f, _ in per) / sum(n for _, n in per)
-    familywise = sum(f > 0 for f, _ in fam) / len(fam)
-    assert rate < 0.10  # nominal 0.05 per comparison
-    assert familywise <= 0.25  # nominal 0.05 per audit; 8 audits
+    a, b = tmp / f"a{seed}.mcap", tmp / f"b{seed}.mcap"
+    if not a.exists():
+        write_native_log(a, simulate(SimConfig(seed=seed, duration_s=duration_s)))
+        write_native_log(b, simulate(SimConfig(seed=seed, duration_s=duration_s, predictor_seed=1)))
+    opts = AuditOptions(baseline_logs=(a,), candidate_logs=(b,), baseline="simnet@v1", candidate="simnet@v1",
+                        resamples=resamples, cal_resamples=cal_resamples, boot_seed=seed, multiplicity=multiplicity)
+    loaded = load_audit_inputs(opts, tmp)
+    return compare_releases(*_labels("simnet@v1", "simnet@v1"), loaded.step_s, loaded.paired, opts).result
+
+
+def test_aa_copies_give_no_verdict(tmp_path):
+    """Two short A/A drives (seeds 21, 22; not chosen after the fact): no better, worse or fail anywhere.
+
+    Simultaneous mode holds 95 % for the whole audit, so each passes with probability >= 0.95; the point is a
+    quick regression check that an A/A audit decides comparisons and finds nothing.
+    """
+    for seed in (21, 22):
+        doc = _aa_audit(seed, 60.0, tmp_path, "simultaneous", 400, 100)
+        verdicts = [c["verdict"] for c in doc["comparisons"]]
+        assert not {"better", "worse", "fail"} & set(verdicts), [c for c in doc["comparisons"] if c["verdict"] not in ("no_change", "insufficient_data")]
+        assert verdicts.count("no_change") >= 20  # all 15 point metrics and some coverage / calibration ones
+
+
+@pytest.mark.slow
+def test_aa_false_difference_rate_over_seeds(tmp_path):
+    """A/A copies over 16 drives of 90 s (seeds 300-315): false differences not above the nominal 5 %.
+
+    Family-wise (simultaneous): the number of audits with any better / worse / fail is not significantly
+    above 5 % by a one-sided binomial test at 1 % (with 16 audits: at most 3 trip). Per comparison: the
+    false share of the decided comparisons, by the same test; comparisons of one audit are positively
+    correlated, which widens the true spread of that share, so this criterion is stricter than its level.
+    """
+    from scipy.stats import binom
+
+    per, tripped = [], []
+    for seed in range(300, 316):
+        sim = _aa_audit(seed, 90.0, tmp_path, "simultaneous", 1000, 200)
+        tripped.append(any(c["verdict"] in ("better", "worse", "fail") for c in sim["comparisons"]))
+        pc = _aa_audit(seed, 90.0, tmp_path, "per-comparison", 1000, 200)
+        decided = [c for c in pc["comparisons"] if c["verdict"] != "insufficient_data"]
+        per.append((sum(c["verdict"] != "no_change" for c in decided), len(decided)))
+    k, n = sum(tripped), len(tripped)
+    assert binom.sf(k - 1, n, 0.05) >= 0.01, f"{k} of {n} A/A audits tripped"
+    false, decided = sum(f for f, _ in per), sum(d for _, d in per)
+    assert decided >= 16 * 25  # most point metrics and coverage verdicts are decidable
+    assert binom.sf(false - 1, decided, 0.05) >= 0.01, f"{false} false of {decided} decided comparisons"

@@ -10,8 +10,10 @@ from replay.audit_stats import (
     Verdict,
     coverage_shortfall,
     critical_time_from_radii,
+    _jointly_bounded,
     prepare_copula,
     ratio_means,
+    ratio_means_se,
     stratified_unit_weights,
     symmetric_intervals,
     unit_sums,
@@ -190,3 +192,75 @@ def test_critical_time_from_radii():
     q = np.array([[0.5, 1.0, 2.0, 3.0], [0.1, 0.1, 0.1, 0.1], [np.inf] * 4])
     # c = e^2, r = 0.5: a step is unreliable once w > 2 (w = 2 gives exactly 0.5); inf is unreliable at once
     assert critical_time_from_radii(q, np.exp(2.0), 0.5, 0.5).tolist() == [1.5, 2.0, 0.0]
+
+
+def test_ratio_means_se_is_the_linearised_cluster_se():
+    rng = np.random.default_rng(8)
+    sums, counts = rng.normal(size=(7, 2)), rng.integers(1, 5, size=(7, 2)).astype(float)
+    w = np.vstack([np.ones(7), rng.integers(0, 3, 7)])
+    m, se = ratio_means_se(w, sums, counts)
+    for r in range(2):  # by hand: r = sum(w s) / sum(w c), var = sum(w (s - r c)^2) / sum(w c)^2
+        ratio = (w[r] @ sums) / (w[r] @ counts)
+        var = (w[r] @ (sums - ratio * counts) ** 2) / (w[r] @ counts) ** 2
+        assert np.allclose(m[r], ratio) and np.allclose(se[r], np.sqrt(var))
+    # a difference with no spread at all (every unit exactly at the ratio) has se exactly 0
+    _, se0 = ratio_means_se(np.ones((1, 3)), np.array([[2.0], [4.0], [6.0]]), np.array([[1.0], [2.0], [3.0]]))
+    assert se0[0, 0] == 0.0
+
+
+def _aa_false_rate(n_units: int, studentised: bool, replicates: int = 1000, seed: int = 0) -> float:
+    """Per-comparison false rate on ``replicates`` synthetic A/A data sets at once (one per column).
+
+    Each data set: ``n_units`` clusters of 1-15 instances, a shared per-cluster effect and instance noise,
+    no difference between the releases; the audit's cluster bootstrap of the paired ratio mean, 95 %.
+    """
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(1, 16, size=(n_units, replicates)).astype(float)
+    sums = rng.normal(size=(n_units, replicates)) * counts * 0.8 + rng.normal(size=(n_units, replicates)) * np.sqrt(counts)
+    w = stratified_unit_weights(np.zeros(n_units, np.int64), 1000, rng)
+    d, se = ratio_means_se(np.ones((1, n_units)), sums, counts)
+    d_star, se_star = ratio_means_se(w, sums, counts)
+    args = (se[0], se_star) if studentised else ()
+    iv = symmetric_intervals(d[0], d_star, 0.95, Multiplicity.PER_COMPARISON, *args)
+    assert iv.valid.all()
+    return float(((iv.lo > 0) | (iv.hi < 0)).mean())
+
+
+@pytest.mark.parametrize("n_units", [12, 25, 60])
+def test_studentised_interval_false_rate_is_nominal(n_units):
+    """1000 replicates: the false rate is inside the 99 % binomial band around 5 % (0.033-0.068)."""
+    rate = _aa_false_rate(n_units, studentised=True)
+    assert 0.033 <= rate <= 0.068, rate
+
+
+def test_plain_bootstrap_interval_under_covers_with_few_clusters():
+    """Why the point metrics are studentised: with 12 clusters the plain interval is false ~9 % of the time."""
+    assert _aa_false_rate(12, studentised=False) > 0.075
+
+
+def test_simultaneous_family_keeps_the_finite_comparisons():
+    rng = np.random.default_rng(9)
+    ds = rng.normal(size=(2000, 4))
+    ds[:300, 3] = np.inf  # 15 % infinite: cannot be bounded within the family's budget
+    ds[:20, 2] = np.inf  # 1 %: fits the budget (2.5 % for confidence 0.95)
+    sim = symmetric_intervals(np.zeros(4), ds, 0.95, Multiplicity.SIMULTANEOUS)
+    assert sim.valid.tolist() == [True, True, True, False]
+    inside = np.all(np.abs(ds[:, :3]) <= sim.hi[None, :3], axis=1)
+    assert inside.mean() >= 0.95
+    inf = np.isinf(ds)
+    assert _jointly_bounded(inf, np.ones(4, bool), 0.025).tolist() == [True, True, True, False]
+
+
+def test_coverage_shortfall_design_effect_of_clustered_scores():
+    # 0.86 at alpha 0.1 with n2 = 1000: significant if the 1000 scores were independent...
+    args = (np.array([0.86]), np.array([0.012]), np.array([0.1]), np.array([1000]), 0.95)
+    assert coverage_shortfall(*args)[0][0]
+    # ...but the test units show a design effect of ~8 (bootstrap sd 0.049 on 400 instances, binomial 0.017),
+    # so the calibration's 1000 scores count as ~125, whose quantile spreads enough to explain 0.86.
+    fail, z = coverage_shortfall(np.array([0.86]), np.array([0.049]), np.array([0.1]), np.array([1000]), 0.95, np.array([400]))
+    assert not fail[0] and -1.645 < z[0] < 0
+    # no clustering (bootstrap sd = binomial sd): the design effect is 1, same n2
+    sd = np.sqrt(0.86 * 0.14 / 400)
+    _, z1 = coverage_shortfall(np.array([0.86]), np.array([sd]), np.array([0.1]), np.array([1000]), 0.95, np.array([400]))
+    _, z0 = coverage_shortfall(np.array([0.86]), np.array([sd]), np.array([0.1]), np.array([1000]), 0.95)
+    assert z1[0] == pytest.approx(z0[0], abs=0.02)
