@@ -78,8 +78,11 @@ __all__ = ["FAIL_EXIT_CODE", "MIN_UNITS", "AuditOptions", "FailOn", "PairedInsta
 FAIL_EXIT_CODE = 3
 """Exit status of ``--fail-on`` when the gate trips (0 success, 1 data error, 2 usage error are taken)."""
 
-MIN_UNITS = 5
-"""Fewest units (agents or logs) with instances in a scenario for a verdict; fewer give insufficient_data."""
+MIN_UNITS = 10
+"""Fewest units (agents or logs) with instances in a scenario for a verdict; fewer give insufficient_data.
+
+The studentised bootstrap is unstable below about ten clusters (a resample of a few agents can have a
+standard error near zero): on the 6-agent Autoware recording a limit of 5 gave intervals of +-100 m."""
 
 POINT_METRICS = ("min_ade_m", "min_fde_m", "miss_rate")
 N_FAMILIES = 3  # point metrics, calibration metrics (area, critical times), coverage
