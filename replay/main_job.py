@@ -72,10 +72,13 @@ def main_job(opts: MainJobOptions) -> RunResult:
     saved: CalibrationFile | None = load_calibration(opts.calibration_file) if opts.calibration_file else None
     paths = output_paths(opts.log, opts.out_dir)
     with tempfile.TemporaryDirectory(prefix="uqreplay-") as work:
+        def show_warnings(alignment) -> None:  # noqa: ANN001
+            for w in alignment.warnings:
+                click.echo(f"uqreplay: warning: {w}", err=True)
+
         with progress_bar("align + frenet", unit="inst") as bar:
-            result = run(opts.log, opts.read, opts.calibration, opts.risk, saved=saved, work_dir=Path(work), progress=bar.update)
-        for w in result.alignment.warnings:
-            click.echo(f"uqreplay: warning: {w}", err=True)
+            result = run(opts.log, opts.read, opts.calibration, opts.risk, saved=saved, work_dir=Path(work),
+                         progress=bar.update, on_aligned=show_warnings)
         print_alignment(result.alignment)
         print_calibration_tables(result.evaluations)
         print_critical_tables(result.evaluations)

@@ -323,9 +323,16 @@ def run(
     families: Mapping[str, Family] = DEFAULT_FAMILIES,
     work_dir: Path | None = None,
     progress: Callable[[int], None] | None = None,
+    on_aligned: Callable[[AlignmentResult], None] | None = None,
 ) -> RunResult:
-    """The main job up to the discriminator: align, calibrate (or apply ``saved``), measure, discriminate."""
+    """The main job up to the discriminator: align, calibrate (or apply ``saved``), measure, discriminate.
+
+    ``on_aligned`` sees the alignment before calibration starts (the CLI prints its warnings there, so a
+    salvaged or partial log says so even when calibration then fails).
+    """
     alignment = run_alignment(path, read_cfg, work_dir=work_dir, progress=progress)
+    if on_aligned is not None:
+        on_aligned(alignment)
     evaluations = {}
     for key, store in alignment.stores.items():
         meta = alignment.metas[key]

@@ -124,6 +124,7 @@ def iter_messages(
             report.reader = "non-seeking"
             report.fallback_reason = reason
             it = NonSeekingReader(f, validate_crcs=True).iter_messages(topics=wanted, log_time_order=False)
+        read_here = 0
         while True:
             try:
                 item = next(it)
@@ -133,11 +134,13 @@ def iter_messages(
                 offset = f.tell()
                 report.truncated = True
                 report.damage = f"{type(exc).__name__}: {exc}".strip().rstrip(":")
+                which = "of every topic" if wanted is None else "of " + ", ".join(sorted(wanted))
                 report.warn(
                     f"{path}: damaged or truncated near byte {offset} ({report.damage}); salvaged "
-                    f"{report.messages_read} messages from the complete chunks before it"
+                    f"{read_here} messages {which} from the complete chunks before it"
                 )
                 return
+            read_here += 1
             report.messages_read += 1
             yield item
 
