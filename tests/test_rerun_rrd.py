@@ -412,3 +412,20 @@ def test_screenshot_shows_the_birds_eye_view(drive: Path, result: RunResult, tmp
     counts = {name: int(test(r, g, b).sum()) for name, test, _ in PIXEL_CHECKS}
     missing = [f"{name}: {counts[name]} < {least} pixels" for name, _, least in PIXEL_CHECKS if counts[name] < least]
     assert not missing, f"screenshot {png}: " + "; ".join(missing)
+
+
+@pytest.mark.parametrize(
+    ("ids", "expected"),
+    [
+        (["car01", "ego"], ["car01", "ego"]),
+        (["5e8deacb08a25b428b549c91f087a034", "ego"], ["5e8deacb…", "ego"]),
+        # Cutting would merge two agents: the full ids stay.
+        (["5e8deacb08a25b428b549c91f087a034", "5e8deacbffffffffffffffffffffffff"],
+         ["5e8deacb08a25b428b549c91f087a034", "5e8deacbffffffffffffffffffffffff"]),
+    ],
+    ids=["short", "uuid", "uuid-prefix-clash"],
+)
+def test_box_labels_cut_long_ids(ids: list[str], expected: list[str]) -> None:
+    from replay.export.rerun_rrd import _short_labels
+
+    assert _short_labels(np.array(ids)).tolist() == expected

@@ -280,6 +280,14 @@ def select_frames(times_ns: NDArrayInt, stride: int, max_frames: int | None) -> 
 # ----------------------------------------------------------------------------------------------------------
 
 
+def _short_labels(ids: np.ndarray, width: int = 8) -> np.ndarray:
+    """Box labels: ids longer than ``width + 4`` (32-hex UUIDs of ROS logs) cut to their first ``width`` characters
+    and an ellipsis, unless that would make two agents' labels equal."""
+    ids = ids.astype(str)
+    short = np.array([i if len(i) <= width + 4 else i[:width] + "…" for i in ids.tolist()], dtype=object).astype(str)
+    return short if np.unique(short).size == np.unique(ids).size else ids
+
+
 def _view_xy(xy_m: NDArrayFloat, y_up: bool) -> np.ndarray:
     """(..., 2) map-frame points as float32 view coordinates: y negated when ``y_up`` (Rerun 2D is y-down)."""
     out = np.array(xy_m, dtype=np.float32)
@@ -431,7 +439,7 @@ def _log_tracks(stream: rr.RecordingStream, tracks: Tracks, cfg: RrdConfig) -> d
         cols = rr.Boxes2D.columns(
             centers=_view_xy(tracks.xy_m[rows], cfg.y_up),
             half_sizes=_aabb_half_sizes(size[a], tracks.heading_rad[rows]).astype(np.float32),
-            labels=tracks.agent_ids[a].astype(str),
+            labels=_short_labels(tracks.agent_ids)[a],
             colors=colors,
         )
         # Every selected time gets a row, empty where no box: a box must not linger after its agent left.
