@@ -511,6 +511,10 @@ def test_main_job_on_the_autoware_recording(shared_data: Path, tmp_path: Path, c
         assert pred["scenarios"][empty]["n_test"] == 0
         assert all(a["status"] == "insufficient_data" for a in pred["scenarios"][empty]["alphas"].values())
     assert "perception_object_recognition_objects" in stdout
+    # Seven agents: no scenario has the independent agents a conformal rank needs, so none is ok.
+    statuses = {a["status"] for sc in pred["scenarios"].values() for a in sc["alphas"].values()}
+    assert statuses == {"insufficient_data"}
+    _check_outputs_validate(log, paths[0], paths[2])
     rerun = _rerun()
     if rerun is None:
         pytest.skip("rerun CLI not installed")
@@ -518,6 +522,29 @@ def test_main_job_on_the_autoware_recording(shared_data: Path, tmp_path: Path, c
     assert proc.returncode == 0 and "1 file verified" in proc.stdout + proc.stderr
     proc = subprocess.run([str(rerun), "mcap", "check", str(paths[0])], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "/uq/intervals" in proc.stdout and "/perception/object_recognition/objects" in proc.stdout
+
+
+def _check_outputs_validate(log: Path, uq_mcap: Path, summary: Path) -> None:
+    """Every /uq message and the summary validate against their schemas; the input's messages are all copied."""
+    from jsonschema import Draft202012Validator
+
+    from replay.export.mcap_annotate import NEW_CHANNELS
+    from replay.io.schemas import schema_json
+
+    Draft202012Validator(schema_json("uqreplay.Summary")).validate(json.loads(summary.read_text()))
+    validators = {t: Draft202012Validator(schema_json(name)) for t, name in NEW_CHANNELS}
+    copied: dict[str, int] = {}
+    with uq_mcap.open("rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages():
+            if ch.topic in validators:
+                validators[ch.topic].validate(json.loads(msg.data))
+            copied[ch.topic] = copied.get(ch.topic, 0) + 1
+    with log.open("rb") as f:
+        original: dict[str, int] = {}
+        for _, ch, _msg in make_reader(f).iter_messages():
+            original[ch.topic] = original.get(ch.topic, 0) + 1
+    assert {t: copied[t] for t in original} == original
+    assert all(copied.get(t, 0) > 0 for t in validators)
 
 
 # ----------------------------------------------------------------------------------------------- the map fallbacks
