@@ -62,6 +62,10 @@ elif mode == "warm":
     z, i = np.zeros(2), np.zeros(1, np.int64)
     K.project_in_window(*[z] * 12, np.zeros(1, np.int64), np.ones(1, np.int64), z[:1], 8.0, i, z[:1], z[:1], z[:1], z[:1], z[:1])
     K.nearest_on_polyline(z, z, z + 1, z, z + 1, z, z)
+    if hasattr(K, "path_arc_windows"):  # the glue and start-lane kernels (absent in older trees)
+        K.path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros(1), 1.0, 1.0)
+        K.lane_candidates(np.zeros((1, 4)), np.array([0, 1]), np.zeros((1, 2)), np.ones((1, 2)), np.ones(1),
+                          np.zeros(1), np.zeros(1, np.int64), np.zeros((1, 2)), 1.0)
     extra = {}
 elif mode == "pipeline":
     import tempfile
@@ -80,6 +84,8 @@ elif mode == "pipeline":
     timed(F, "_project_core", "projection")
     timed(P.frenet, "frenet_errors", "frenet total")
     timed(S.AlignedWriter, "write", "parquet spill")
+    # The Parquet encode-and-write alone, inside the spill (the rest of it: float32 casts, padding, Arrow arrays).
+    timed(S.pq.ParquetWriter, "write_table", "parquet write_table")
     with tempfile.TemporaryDirectory() as d:
         res = P.run_alignment(path, ReadConfig(), work_dir=Path(d))
         extra = {k: c.total("complete") + c.total("partial") + c.total("no_future") for k, c in res.counts.items()}

@@ -375,3 +375,174 @@ def nearest_on_polyline(
         out_j, out_d2, out_tc,
     )
     return out_j, out_d2, out_tc
+
+
+@_jit
+def _path_arc_windows(  # noqa: PLR0913
+    path, start, s0, window, max_lag, with_windows, out_arc, out_lo, out_hi, out_hint, whole  # noqa: ANN001
+):
+    """Travelled arc (and windows) of (N, T) paths whose points and start are all finite; ``whole`` marks them.
+
+    ``frenet._arc_from_start``'s fast path (sqrt(dx*dx + dy*dy) per step, a running sum from the start) and
+    ``frenet._path_windows``' arithmetic, in the same order: bitwise the same numbers. Rows with a NaN
+    point or start are left for the numpy code (``whole`` False)."""
+    n, t = path.shape[0], path.shape[1]
+    for i in range(n):
+        ok = np.isfinite(start[i, 0]) and np.isfinite(start[i, 1])
+        j = 0
+        while ok and j < t:
+            ok = np.isfinite(path[i, j, 0]) and np.isfinite(path[i, j, 1])
+            j += 1
+        whole[i] = ok
+        if not ok:
+            continue
+        dx = path[i, 0, 0] - start[i, 0]
+        dy = path[i, 0, 1] - start[i, 1]
+        acc = np.sqrt(dx * dx + dy * dy)
+        out_arc[i, 0] = acc
+        for j in range(1, t):
+            dx = path[i, j, 0] - path[i, j - 1, 0]
+            dy = path[i, j, 1] - path[i, j - 1, 1]
+            acc = acc + np.sqrt(dx * dx + dy * dy)
+            out_arc[i, j] = acc
+        if with_windows:
+            for j in range(t):
+                a = out_arc[i, j]
+                h = s0[i] + a
+                lag = max_lag if (a > max_lag or max_lag != max_lag) else a  # np.minimum: NaN propagates
+                out_hint[i, j] = h
+                out_lo[i, j] = h - lag - window
+                out_hi[i, j] = h + window
+
+
+def path_arc_windows(
+    path_xy_m: NDArrayFloat,
+    start_xy_m: NDArrayFloat,
+    s0_m: NDArrayFloat | None = None,
+    window_m: float = 0.0,
+    max_lag_m: float = 0.0,
+) -> tuple[NDArrayFloat, NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None, np.ndarray]:
+    """Arc length from the start along (N, T, 2) paths, and with ``s0_m`` the windows of a windowed search.
+
+    Only rows whose start and points are all finite are computed (``whole``); the others are garbage, for the
+    caller to fill by the numpy code.
+
+    Args:
+        path_xy_m: (N, T, 2) paths.
+        start_xy_m: (N, 2) start positions.
+        s0_m: (N,) route s of the starts (None: no windows).
+        window_m: search slack.
+        max_lag_m: largest lag of the foot behind the travelled arc.
+
+    Returns:
+        (N, T) arc; (N, T) lo, hi and hint (``s0 + arc``), None without ``s0_m``; (N,) bool whole.
+    """
+    path = np.ascontiguousarray(path_xy_m, np.float64)
+    n, t = path.shape[:2]
+    start = np.ascontiguousarray(np.asarray(start_xy_m, np.float64).reshape(n, 2))
+    arc = np.empty((n, t))
+    with_windows = s0_m is not None
+    shape = (n, t) if with_windows else (0, 0)
+    lo, hi, hint = np.empty(shape), np.empty(shape), np.empty(shape)
+    whole = np.empty(n, dtype=np.bool_)
+    s0 = np.ascontiguousarray(s0_m, np.float64) if with_windows else np.zeros(n)
+    _path_arc_windows(
+        path, start, s0,
+        float(window_m), float(max_lag_m), with_windows, arc, lo, hi, hint, whole,
+    )
+    if not with_windows:
+        return arc, None, None, None, whole
+    return arc, lo, hi, hint, whole
+
+
+@_jit
+def _lane_candidates(
+    bbox, seg_off, ax, ay, ux, uy, length, i0, i1, order, qx, qy, cap, out_pt, out_lane, out_seg, out_d2, out_tc
+):  # noqa: ANN001, PLR0913
+    """Nearest segment of every lane to the t0 points near its box (``frenet._match_start_lanes``' loop).
+
+    Lane by lane, the points ``order[i0[i]:i1[i]]`` (x within the box ± cap) whose y is within the box ± cap,
+    each searched densely over the lane's segments with :func:`_nearest_on_polyline`'s arithmetic (clipped at
+    both ends, first among equals). Returns the number of (point, lane) rows written, in lane-major order."""
+    n = 0
+    for i in range(bbox.shape[0]):
+        s0 = seg_off[i]
+        s1 = seg_off[i + 1]
+        if s1 == s0 or i1[i] <= i0[i]:
+            continue
+        ylo = bbox[i, 1] - cap
+        yhi = bbox[i, 3] + cap
+        for r in range(i0[i], i1[i]):
+            p = order[r]
+            x = qx[p]
+            y = qy[p]
+            if not (y >= ylo and y <= yhi):
+                continue
+            best = np.inf
+            bj = 0
+            btc = np.nan
+            for k in range(s0, s1):
+                wx = x - ax[k]
+                wy = y - ay[k]
+                t = wx * ux[k] + wy * uy[k]
+                tc = min(max(t, 0.0), length[k])
+                a = wx - tc * ux[k]
+                b = wy - tc * uy[k]
+                d2 = a * a + b * b
+                if d2 < best:
+                    best = d2
+                    bj = k
+                    btc = tc
+            out_pt[n] = p
+            out_lane[n] = i
+            out_seg[n] = bj
+            out_d2[n] = best
+            out_tc[n] = btc
+            n += 1
+    return n
+
+
+def lane_candidates(
+    bbox: NDArrayFloat,
+    seg_off: NDArrayInt,
+    seg_a: NDArrayFloat,
+    seg_u: NDArrayFloat,
+    seg_len: NDArrayFloat,
+    xs: NDArrayFloat,
+    order: NDArrayInt,
+    start_xy: NDArrayFloat,
+    cap: float,
+) -> tuple[NDArrayInt, NDArrayInt, NDArrayInt, NDArrayFloat, NDArrayFloat]:
+    """Every (point, lane) pair of the start-lane search, with the lane's nearest segment to the point.
+
+    Args:
+        bbox: (L, 4) lane boxes xmin, ymin, xmax, ymax.
+        seg_off: (L+1,) lane i's segments are ``seg_off[i]:seg_off[i+1]``.
+        seg_a, seg_u, seg_len: (S, 2), (S, 2), (S,) segment starts, unit tangents and lengths.
+        xs: (C,) sorted x of the candidate points ``order``.
+        order: (C,) indices into ``start_xy`` of the finite points, by x.
+        start_xy: (B, 2) points.
+        cap: largest distance of interest (the boxes are widened by it).
+
+    Returns:
+        point index, lane index, global segment index, squared distance and clipped along-segment coordinate
+        of each pair, lane by lane (points by x within a lane).
+    """
+    f64 = np.float64
+    i0 = np.searchsorted(xs, bbox[:, 0] - cap, side="left").astype(np.int64)
+    i1 = np.searchsorted(xs, bbox[:, 2] + cap, side="left").astype(np.int64)
+    cap_rows = int(np.maximum(i1 - i0, 0).sum())
+    out_pt = np.empty(cap_rows, np.int64)
+    out_lane = np.empty(cap_rows, np.int64)
+    out_seg = np.empty(cap_rows, np.int64)
+    out_d2 = np.empty(cap_rows, f64)
+    out_tc = np.empty(cap_rows, f64)
+    n = _lane_candidates(
+        np.ascontiguousarray(bbox, f64), np.ascontiguousarray(seg_off, np.int64),
+        np.ascontiguousarray(seg_a[:, 0]), np.ascontiguousarray(seg_a[:, 1]),
+        np.ascontiguousarray(seg_u[:, 0]), np.ascontiguousarray(seg_u[:, 1]), np.ascontiguousarray(seg_len, f64),
+        i0, i1, np.ascontiguousarray(order, np.int64),
+        np.ascontiguousarray(start_xy[:, 0], f64), np.ascontiguousarray(start_xy[:, 1], f64), float(cap),
+        out_pt, out_lane, out_seg, out_d2, out_tc,
+    )
+    return out_pt[:n], out_lane[:n], out_seg[:n], out_d2[:n], out_tc[:n]

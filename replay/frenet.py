@@ -1654,6 +1654,37 @@ def _path_windows(
     return lo, hi
 
 
+def _arc_and_windows(
+    path_xy_m: NDArrayFloat,
+    start_xy_m: NDArrayFloat | None,
+    s0_m: NDArrayFloat | None,
+    window_m: float = 0.0,
+    max_lag_m: float = 0.0,
+) -> tuple[NDArrayFloat, NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None]:
+    """:func:`_arc_from_start` and, given ``s0_m``, :func:`_path_windows` and the hints ``s0 + arc``.
+
+    With the compiled kernels, rows whose start and points are all finite (the usual case) are computed in one
+    compiled pass (bitwise the same numbers); the rest, and the numpy path, by the numpy functions.
+
+    Returns:
+        (N, T) arc; (N, T) lo, hi and hint (None without ``s0_m``).
+    """
+    if _kernels.enabled() and start_xy_m is not None:
+        arc, lo, hi, hint, whole = _kernels.path_arc_windows(path_xy_m, start_xy_m, s0_m, window_m, max_lag_m)
+        if not whole.all():
+            bad = np.flatnonzero(~whole)
+            arc[bad] = _arc_from_start(np.asarray(path_xy_m)[bad], np.asarray(start_xy_m)[bad])
+            if s0_m is not None:
+                lo[bad], hi[bad] = _path_windows(arc[bad], s0_m[bad], window_m, max_lag_m)
+                hint[bad] = s0_m[bad][:, None] + arc[bad]
+        return arc, lo, hi, hint
+    arc = _arc_from_start(path_xy_m, start_xy_m)
+    if s0_m is None:
+        return arc, None, None, None
+    lo, hi = _path_windows(arc, s0_m, window_m, max_lag_m)
+    return arc, lo, hi, s0_m[:, None] + arc
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Public projection API
 # ----------------------------------------------------------------------------------------------------------
@@ -1760,9 +1791,7 @@ def _project_paths_core(
 ) -> NDArrayFloat:
     """(N, T, 2) paths on routes ``route_of_path`` (N,) → (N, T, 2) (s, d); see :func:`project_path`."""
     n, t = path_xy_m.shape[:2]
-    arc = _arc_from_start(path_xy_m, start_xy_m)
-    lo, hi = _path_windows(arc, s0_m, window_m, max_lag_m)
-    hint = s0_m[:, None] + arc
+    _, lo, hi, hint = _arc_and_windows(path_xy_m, start_xy_m, s0_m, window_m, max_lag_m)
     out = _project_core(
         seg, np.repeat(route_of_path, t), path_xy_m.reshape(-1, 2), lo.reshape(-1), hi.reshape(-1), hint.reshape(-1)
     )
@@ -1995,9 +2024,12 @@ class RouteSet:
         parts = [x.xy_m for x in self.routes]
         lens = [p.shape[0] for p in parts]
         uses_path = self.route_of_instance < 0
-        path = np.where(uses_path[:, None, None], self.path_xy_m, np.nan)
-        xy = np.concatenate([*parts, path.reshape(-1, 2)]) if parts else path.reshape(-1, 2)
-        rv = np.concatenate([np.repeat(np.arange(r), lens), r + np.repeat(np.arange(b), m)]).astype(np.int64)
+        # Only the instances on their own path route contribute vertices (the others' routes stay empty: the
+        # same table as NaN-padding them, which from_vertices drops, without building and scanning the NaNs).
+        own = np.flatnonzero(uses_path)
+        path = self.path_xy_m[own].reshape(-1, 2)
+        xy = np.concatenate([*parts, path]) if parts else path
+        rv = np.concatenate([np.repeat(np.arange(r), lens), r + np.repeat(own, m)]).astype(np.int64)
         seg = _Segments.from_vertices(xy, rv, r + b)
         row = np.where(uses_path, r + np.arange(b), self.route_of_instance)
         return seg, row.astype(np.int64)
@@ -2304,6 +2336,53 @@ def _guide_score(geo: _MapGeometry, lane: int, guide: NDArrayFloat) -> NDArrayFl
         return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
+def _start_candidates(
+    geo: _MapGeometry, start_xy: NDArrayFloat, order: NDArrayInt, xs: NDArrayFloat, cap: float
+) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat, NDArrayFloat, NDArrayInt] | None:
+    """Every (point, lane) pair within ``cap`` of each other: point, lane, distance, foot s and segment index,
+    lane by lane (points by x within a lane); None if there is none. ``order`` holds the finite points by x,
+    ``xs`` their x. A loop over lanes, vectorised over the points near each lane's box."""
+    rec_pt, rec_lane, rec_dist, rec_s, rec_seg = [], [], [], [], []
+    for i in range(geo.lane_len.shape[0]):
+        xmin, ymin, xmax, ymax = geo.lane_bbox[i]
+        i0, i1 = np.searchsorted(xs, [xmin - cap, xmax + cap], side="left")
+        if i1 <= i0:
+            continue
+        pts_i = order[i0:i1]
+        y = start_xy[pts_i, 1]
+        pts_i = pts_i[(y >= ymin - cap) & (y <= ymax + cap)]
+        if pts_i.size == 0:
+            continue
+        dist, fs, segi = geo.nearest_on_lane(i, start_xy[pts_i])
+        near = dist <= cap
+        if not near.any():
+            continue
+        rec_pt.append(pts_i[near])
+        rec_lane.append(np.full(int(near.sum()), i, dtype=np.int64))
+        rec_dist.append(dist[near])
+        rec_s.append(fs[near])
+        rec_seg.append(segi[near])
+    if not rec_pt:
+        return None
+    return tuple(np.concatenate(r) for r in (rec_pt, rec_lane, rec_dist, rec_s, rec_seg))  # type: ignore[return-value]
+
+
+def _start_candidates_compiled(
+    geo: _MapGeometry, start_xy: NDArrayFloat, order: NDArrayInt, xs: NDArrayFloat, cap: float
+) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat, NDArrayFloat, NDArrayInt] | None:
+    """:func:`_start_candidates` by one compiled pass over the lanes (the same pairs, order and arithmetic as
+    :meth:`_MapGeometry.nearest_on_lane`'s compiled dense search)."""
+    pt, ln, segi, d2, tc = _kernels.lane_candidates(
+        geo.lane_bbox, geo.seg_off, geo.seg_a, geo.seg_u, geo.seg_len, xs, order, start_xy, cap
+    )
+    dist = np.sqrt(d2)
+    near = dist <= cap
+    if not near.any():
+        return None
+    pt, ln, dist, segi = pt[near], ln[near], dist[near], segi[near]
+    return pt, ln, dist, geo.seg_s[segi] + tc[near], segi
+
+
 def _match_start_lanes(
     geo: _MapGeometry,
     start_xy: NDArrayFloat,
@@ -2327,36 +2406,14 @@ def _match_start_lanes(
     cand = np.flatnonzero(finite)
     order = cand[np.argsort(start_xy[cand, 0], kind="stable")]
     xs = start_xy[order, 0]
-    rec_pt, rec_lane, rec_dist, rec_s, rec_compat = [], [], [], [], []
-    cap = max_distance_m
-    for i in range(n_lanes):
-        xmin, ymin, xmax, ymax = geo.lane_bbox[i]
-        i0, i1 = np.searchsorted(xs, [xmin - cap, xmax + cap], side="left")
-        if i1 <= i0:
-            continue
-        pts_i = order[i0:i1]
-        y = start_xy[pts_i, 1]
-        pts_i = pts_i[(y >= ymin - cap) & (y <= ymax + cap)]
-        if pts_i.size == 0:
-            continue
-        dist, fs, segi = geo.nearest_on_lane(i, start_xy[pts_i])
-        near = dist <= cap
-        if not near.any():
-            continue
-        pts_i, dist, fs, segi = pts_i[near], dist[near], fs[near], segi[near]
-        diff = np.abs(_wrap(start_heading[pts_i] - geo.seg_heading[segi]))
-        rec_pt.append(pts_i)
-        rec_lane.append(np.full(pts_i.size, i, dtype=np.int64))
-        rec_dist.append(dist)
-        rec_s.append(fs)
-        rec_compat.append(diff <= max_heading_diff_rad)  # NaN heading: never compatible
-    if not rec_pt:
+    found = (_start_candidates_compiled if _kernels.enabled() else _start_candidates)(
+        geo, start_xy, order, xs, max_distance_m
+    )
+    if found is None:
         return lane, foot
-    pt = np.concatenate(rec_pt)
-    ln = np.concatenate(rec_lane)
-    dist = np.concatenate(rec_dist)
-    fs = np.concatenate(rec_s)
-    compat = np.concatenate(rec_compat)
+    pt, ln, dist, fs, segi = found
+    diff = np.abs(_wrap(start_heading[pt] - geo.seg_heading[segi]))
+    compat = diff <= max_heading_diff_rad  # NaN heading: never compatible
     best_c = np.full(b, np.inf)
     np.minimum.at(best_c, pt[compat], dist[compat])
     best_a = np.full(b, np.inf)
@@ -2517,7 +2574,7 @@ def select_routes(
 
     geo = _map_geometry(lane_map)
     start_lane, foot_s = _match_start_lanes(geo, start, heading, guide, max_heading_diff_rad, max_lane_distance_m)
-    arc = _arc_from_start(guide, start)
+    arc = _arc_and_windows(guide, start, None)[0]
     need = np.nan_to_num(np.nanmax(np.where(np.isfinite(guide).all(-1), arc, np.nan), axis=1, initial=0.0))
     need = need + length_margin_m
 
