@@ -17,9 +17,10 @@ per multiplicity mode on the same loaded instances, and reports
     .venv/bin/python benchmarks/aa_rate.py                       # 20 drives of 90 s
     .venv/bin/python benchmarks/aa_rate.py --seeds 4 --resamples 400 --cal-resamples 100   # a quick look
     .venv/bin/python benchmarks/aa_rate.py --json out/aa_rate.json
+    .venv/bin/python benchmarks/aa_rate.py --modes simultaneous,per-comparison,simultaneous-symmetric  # before / after
 
 Logs are simulated once and cached in benchmarks/data/aa/ (git-ignored). CPU-bound: 12-25 s per drive (both modes,
-1000 / 200 resamples) on a shared core; 20 drives took 262 s.
+1000 / 200 resamples) on a shared core; 20 drives took 243 s (338 s with simultaneous-symmetric too).
 """
 
 from __future__ import annotations
@@ -81,9 +82,12 @@ def audit_pair(base: Path, copy: Path, modes: tuple[str, ...], resamples: int, c
     with tempfile.TemporaryDirectory(prefix="aa-rate-") as work:
         loaded = None
         for mode in modes:
+            # "simultaneous-symmetric": the default mode with the earlier symmetric rule for area / critical times
+            multiplicity, _, rule = mode.partition("-symmetric")
             opts = AuditOptions(baseline_logs=(base,), candidate_logs=(copy,), baseline="simnet@v1", candidate="simnet@v1",
                                 resamples=resamples, cal_resamples=cal_resamples, boot_seed=boot_seed,
-                                confidence=confidence, multiplicity=mode, write_html=False, write_rrd=False)
+                                confidence=confidence, multiplicity=multiplicity, write_html=False, write_rrd=False,
+                                calibration_intervals="symmetric" if mode.endswith("-symmetric") else "percentile")
             if loaded is None:
                 loaded = load_audit_inputs(opts, Path(work))
             out[mode] = compare_releases(*_labels("simnet@v1", "simnet@v1"), loaded.step_s, loaded.paired, opts).result
@@ -97,6 +101,10 @@ def _rate_block(rows: list[dict[str, Any]]) -> dict[str, Any]:
     lo, hi = clopper_pearson(k, n) if n else (float("nan"), float("nan"))
     return {"false": k, "decided": n, "total": len(rows), "rate": k / n if n else None, "ci95": [lo, hi],
             "decidable_share": n / len(rows) if rows else None}
+
+
+def _by_metric(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    return {m: _rate_block([r for r in rows if r["metric"] == m]) for m in sorted({r["metric"] for r in rows})}
 
 
 def summarise(docs: list[dict[str, dict[str, Any]]], confidence: float) -> dict[str, Any]:
@@ -114,8 +122,14 @@ def summarise(docs: list[dict[str, dict[str, Any]]], confidence: float) -> dict[
             "decidable": _rate_block(rows),
             "decidable_by_family": {f: _rate_block([r for r in rows if r["family"] == f])
                                     for f in sorted({r["family"] for r in rows})},
+            "decidable_by_metric": _by_metric(rows),
             "per_comparison_level": [d["simultaneous"]["per_comparison_level"] for d in docs],
         }
+    if docs and "simultaneous-symmetric" in docs[0]:
+        rows = [c for d in docs for c in d["simultaneous-symmetric"]["comparisons"]]
+        tripped = [any(c["verdict"] in FALSE for c in d["simultaneous-symmetric"]["comparisons"]) for d in docs]
+        summary["familywise_symmetric"] = {"tripped": sum(tripped), "audits": len(tripped), "decidable": _rate_block(rows),
+                                           "decidable_by_metric": _by_metric(rows)}
     if docs and "per-comparison" in docs[0]:
         rows = [c for d in docs for c in d["per-comparison"]["comparisons"]]
         groups: dict[str, dict[str, list]] = {"metric": defaultdict(list), "scenario": defaultdict(list),
@@ -150,8 +164,17 @@ def print_summary(s: dict[str, Any]) -> None:
         print(f"  decidable verdicts: {_fmt(f['decidable'])}")
         for fam, b in f["decidable_by_family"].items():
             print(f"    {fam:12s} {_fmt(b)}")
+        print("  decidable by metric:")
+        for met, b in f["decidable_by_metric"].items():
+            print(f"    {met:18s} {_fmt(b)}")
         lv = np.array(f["per_comparison_level"], dtype=float)
         print(f"  per-comparison level in simultaneous mode: median {np.median(lv):.4f} (min {lv.min():.4f})")
+    if "familywise_symmetric" in s:
+        f = s["familywise_symmetric"]
+        print(f"earlier symmetric rule for area / critical times (simultaneous): {f['tripped']}/{f['audits']} audits tripped; "
+              f"decidable {_fmt(f['decidable'])}")
+        for met, b in f["decidable_by_metric"].items():
+            print(f"    {met:18s} {_fmt(b)}")
     if "per_comparison" in s:
         p = s["per_comparison"]
         print(f"per-comparison: {_fmt(p['overall'])}")
@@ -171,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resamples", type=int, default=1000)
     ap.add_argument("--cal-resamples", type=int, default=200)
     ap.add_argument("--confidence", type=float, default=0.95)
-    ap.add_argument("--modes", default="simultaneous,per-comparison")
+    ap.add_argument("--modes", default="simultaneous,per-comparison",
+                    help="comma-separated; add simultaneous-symmetric for the earlier area / critical-time rule")
     ap.add_argument("--cache", type=Path, default=DATA)
     ap.add_argument("--json", type=Path, default=None, help="write the summary and per-drive verdicts here")
     args = ap.parse_args(argv)

@@ -21,8 +21,9 @@ miss_rate
 coverage                held-out units, radii fixed             ``fail`` on a significant shortfall of the
                                                                 candidate below 1 - alpha; ``better`` when
                                                                 only the baseline falls short
-box_area_m2             calibration (weighted copula bootstrap)  CI, only where both coverages are valid
-critical_time_s_s/_d_s  calibration (raw-width bootstrap)        CI (longer is better)
+box_area_m2             calibration (weighted copula bootstrap)  percentile CI (may be one-sided), only
+                                                                where both coverages are valid
+critical_time_s_s/_d_s  calibration (raw-width bootstrap)        symmetric CI (longer is better)
 ======================  ======================================  =========================================
 
 Exit code: :data:`FAIL_EXIT_CODE` (3) with ``--fail-on worse`` when any verdict is ``worse`` or ``fail``,
@@ -58,6 +59,7 @@ from replay.audit_stats import (
     coverage_shortfall,
     critical_time_from_radii,
     prepare_copula,
+    percentile_intervals,
     ratio_means,
     ratio_means_se,
     stratified_unit_weights,
@@ -115,6 +117,11 @@ class AuditOptions:
         fail_on: the exit-code gate.
         write_html, write_rrd: optional outputs.
         families: reliability-model family per scenario.
+        calibration_intervals: ``"percentile"`` (the default: box area by
+            :func:`~replay.audit_stats.percentile_intervals`, one-sided bounds past infinite resamples, critical
+            times symmetric, each half of the family's budget) or ``"symmetric"`` (the earlier rule for both in
+            one family, which leaves an area interval with any infinite deviation unbounded; kept to measure the
+            difference).
     """
 
     logs: tuple[Path, ...] = ()
@@ -135,6 +142,7 @@ class AuditOptions:
     write_html: bool = True
     write_rrd: bool = True
     families: Mapping[str, Family] = field(default_factory=lambda: DEFAULT_FAMILIES)
+    calibration_intervals: str = "percentile"
 
     def __post_init__(self) -> None:
         """Coerce enums given as strings, paths, and check the numbers."""
@@ -145,6 +153,8 @@ class AuditOptions:
         object.__setattr__(self, "out_dir", Path(self.out_dir))
         if not 0.5 < self.confidence < 1.0:
             raise ConfigError(f"audit: --confidence {self.confidence} must be in (0.5, 1)")
+        if self.calibration_intervals not in ("percentile", "symmetric"):
+            raise ConfigError(f"audit: calibration_intervals {self.calibration_intervals!r} must be 'percentile' or 'symmetric'")
         if self.resamples < 100 or self.cal_resamples < 50:
             raise ConfigError(f"audit: --resamples {self.resamples} must be >= 100 (and cal_resamples >= 50)")
 
@@ -320,20 +330,33 @@ def _family_confidence(opts: AuditOptions) -> float:
 
 
 def _apply(comps: list[_Comparison], diff_star: np.ndarray, opts: AuditOptions, family: str,
-           se: np.ndarray | None = None, se_star: np.ndarray | None = None) -> Intervals:
+           se: np.ndarray | None = None, se_star: np.ndarray | None = None, percentile: bool = False,
+           confidence: float | None = None) -> Intervals:
     """Intervals and verdicts for one family of comparisons (diff_star (R, M), M = len(comps)).
 
-    With standard errors (``se`` (M,), ``se_star`` (R, M)) the intervals are studentised.
+    With standard errors (``se`` (M,), ``se_star`` (R, M)) the intervals are studentised; with ``percentile``
+    they are :func:`~replay.audit_stats.percentile_intervals` (infinite resamples allowed, a bound may be
+    one-sided: the JSON ``ci`` is then null and the note gives the finite bound). ``confidence`` overrides
+    the family's level (a family split in two).
     """
+    level = _family_confidence(opts) if confidence is None else confidence
     with np.errstate(invalid="ignore"):
         diff = np.array([float(c.candidate) - float(c.baseline) for c in comps])
     suff = np.array([c.sufficient for c in comps], bool)
     ds = np.where(suff[None, :], diff_star, np.nan)
-    iv = symmetric_intervals(np.where(suff, diff, np.nan), ds, _family_confidence(opts), opts.multiplicity, se, se_star)
+    if percentile:
+        iv = percentile_intervals(np.where(suff, diff, np.nan), ds, level, opts.multiplicity)
+    else:
+        iv = symmetric_intervals(np.where(suff, diff, np.nan), ds, level, opts.multiplicity, se, se_star)
     for j, c in enumerate(comps):
         c.diff, c.lo, c.hi, c.family = float(diff[j]), float(iv.lo[j]), float(iv.hi[j]), family
         if c.sufficient and not iv.valid[j]:
-            c.note = (c.note + "; " if c.note else "") + "interval unbounded: radii infinite (or metric undefined) in too many resamples"
+            reason = ("both releases' resampled radii infinite (or the metric undefined) in too many resamples" if percentile
+                      else "radii infinite (or metric undefined) in too many resamples")
+            c.note = (c.note + "; " if c.note else "") + "interval unbounded: " + reason
+        elif c.sufficient and math.isinf(c.lo) != math.isinf(c.hi):
+            side = f"<= {c.hi:.4g}" if math.isinf(c.lo) else f">= {c.lo:.4g}"
+            c.note = (c.note + "; " if c.note else "") + f"one-sided interval: difference {side} (the other side has infinite resamples)"
         c.verdict = verdict(c.lo, c.hi, c.lower_is_better, c.sufficient and bool(iv.valid[j]))
     return iv
 
@@ -464,7 +487,17 @@ def compare_releases(
     # Calibration-dependent metrics: box area and critical times (weighted copula bootstrap).
     valid_cov = {(c.scenario, c.alpha): c.verdict is not Verdict.FAIL and not fail_a[i] for i, c in enumerate(cov_comps)}
     cal_comps, cal_star, cal_note = _calibration_family(a, b, ev_a, ev_b, unit, w, side_inst, alphas, opts, step_s, valid_cov)
-    _apply(cal_comps, cal_star, opts, "calibration")
+    if opts.calibration_intervals == "percentile":
+        # Box area by percentile intervals (infinite resamples allowed), critical times by the symmetric rule
+        # (no infinite resamples; the percentile form of their shifted raw bootstrap was falsely significant
+        # 6 % of the time on A/A drives): two halves of the family's error budget when simultaneous.
+        is_area = np.array([c.metric == "box_area_m2" for c in cal_comps])
+        half = (1.0 - (1.0 - _family_confidence(opts)) / 2.0) if opts.multiplicity is Multiplicity.SIMULTANEOUS else opts.confidence
+        for sub, pct in ((is_area, True), (~is_area, False)):
+            _apply([c for c, k in zip(cal_comps, sub, strict=True) if k], cal_star[:, sub], opts, "calibration", percentile=pct,
+                   confidence=half)
+    else:
+        _apply(cal_comps, cal_star, opts, "calibration")
     comps.extend(cal_comps)
 
     order = {m: i for i, m in enumerate(("min_ade_m", "min_fde_m", "miss_rate", "coverage", "box_area_m2", "critical_time_s_s", "critical_time_d_s"))}

@@ -32,7 +32,13 @@ they get their own matrix over all units at once.
 Intervals. For each comparison j the interval is symmetric around the observed difference ``d_j``,
 ``d_j ± h_j``, ``h_j`` a quantile of the bootstrap deviations ``|d*_j - d_j|`` (:func:`symmetric_intervals`),
 studentised (``|d*_j - d_j| / se*_j``, times ``se_j``) where a standard error exists: the point metrics and
-the coverage differences. Per comparison the quantile is at ``confidence``. Simultaneous (the default, for a
+the coverage differences. Box area uses percentile intervals instead (:func:`percentile_intervals`): a
+resampled calibration can be infinite, and a percentile bound stays finite as long as few enough resamples lie
+at infinity on its side, so a one-sided verdict (``better`` with an unbounded lower bound) is possible;
+resamples where both releases are infinite count against every decision. (Critical times keep the symmetric
+form: they have no infinite resamples, and the percentile form of their shifted raw bootstrap was falsely
+significant 6.4 % of the time on 20 A/A drives.) Per
+comparison the quantile is at ``confidence``. Simultaneous (the default, for a
 gate): one adjusted level for a whole family, so that all its intervals hold together with probability
 ``confidence`` under the bootstrap (min-p over the family's resamples; it accounts for the correlation
 between comparisons, unlike Bonferroni). Families with different resampling schemes are combined by
@@ -67,6 +73,7 @@ __all__ = [
     "coverage_shortfall",
     "critical_time_from_radii",
     "prepare_copula",
+    "percentile_intervals",
     "ratio_means",
     "ratio_means_se",
     "stratified_unit_weights",
@@ -328,6 +335,94 @@ def symmetric_intervals(
     return Intervals(d, lo, hi, boot_sd, valid, float("nan"), level)
 
 
+def percentile_intervals(diff: NDArrayFloat, diff_star: NDArrayFloat, confidence: float, multiplicity: Multiplicity) -> Intervals:
+    """Percentile bootstrap intervals that stay defined when resamples are infinite (box areas).
+
+    The resampled differences are ordered even when some are ``±inf`` (one release's resampled calibration is
+    infinite, the other's finite): the upper bound is the value with at most a ``(1 - L) / 2`` share of the
+    resamples above it, the lower bound likewise from below, at a per-comparison level ``L``. A bound is
+    infinite only when more than that share of the resamples lies at infinity on its side, so "the candidate is
+    finite and smaller in at least 97.5 % of the resamples" decides ``better`` (``hi < 0``) with an unbounded
+    ``lo``. Undefined resamples (NaN: ``inf - inf``, both infinite) carry no order and are counted against any
+    decision: at ``+inf`` for the upper bound and at ``-inf`` for the lower one. ``better`` at level ``L`` thus
+    needs at most ``floor((1 - L) / 2 · R)`` resamples that are ``>= 0`` or undefined, and symmetrically.
+
+    Why percentile and not the symmetric or basic form: a basic interval reflects the lower tail into the upper
+    bound (``2d - q_lo``), so the ``-inf`` resamples that *support* "smaller" would make the bound infinite;
+    only the percentile form decides on the share of resamples of one sign. The sign of a difference is the sign
+    of the log-ratio, so the verdict is the same on the log scale (areas span orders of magnitude). The per
+    comparison false rate on synthetic A/A calibrations is pinned in ``tests/test_audit_stats.py``.
+
+    Simultaneous: one number ``t`` of resamples allowed beyond each bound for the whole family, the largest for
+    which at least a ``confidence`` share of the resamples lies inside *every* interval (the bootstrap min-p
+    adjustment on ranks, as in :func:`symmetric_intervals`; ties and ``±inf`` resamples are inside as long as
+    the bound reaches them, so infinities need no special case); ``L = 1 - 2t / R`` is reported as the per
+    comparison level. Undefined resamples break the joint event wherever they occur, so the
+    family keeps the comparisons with the fewest of them while their union stays within half the error budget
+    (:func:`_jointly_bounded`); the others get no interval. Comparisons without spread are left out of the max.
+
+    Args:
+        diff: (M,) observed differences (NaN: not compared).
+        diff_star: (R, M) resampled differences, ``±inf`` allowed, NaN where undefined.
+        confidence: the level, of each interval or of the whole family (simultaneous).
+        multiplicity: per comparison, or simultaneous.
+
+    Returns:
+        The intervals; ``lo`` or ``hi`` may be ``∓inf`` (a one-sided bound). ``valid`` is False where the
+        observed difference is not finite, where both bounds are infinite, or where the comparison was left out
+        of a simultaneous family.
+
+    Examples:
+        >>> rng = np.random.default_rng(0)
+        >>> ds = rng.normal(-3.0, 1.0, size=(1000, 1)); ds[:50] = -np.inf  # 5 % baseline-infinite resamples
+        >>> iv = percentile_intervals(np.array([-3.0]), ds, 0.95, Multiplicity.PER_COMPARISON)
+        >>> iv.lo[0], bool(-2.0 < iv.hi[0] < -1.0), verdict(iv.lo[0], iv.hi[0], True).value
+        (np.float64(-inf), True, 'better')
+        >>> ds[:40] = np.nan  # 4 % undefined (both infinite): more than 2.5 %, so no upper bound
+        >>> iv = percentile_intervals(np.array([-3.0]), ds, 0.95, Multiplicity.PER_COMPARISON)
+        >>> bool(iv.valid[0]), verdict(iv.lo[0], iv.hi[0], True).value
+        (False, 'insufficient_data')
+    """
+    d = np.asarray(diff, dtype=np.float64)
+    ds = np.asarray(diff_star, dtype=np.float64)
+    r, m = ds.shape
+    undefined = np.isnan(ds)
+    usable = np.isfinite(d)
+    with warnings.catch_warnings():  # all-NaN columns: NaN, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        boot_sd = np.nanstd(np.where(np.isfinite(ds), ds, np.nan), axis=0) if r > 1 else np.full(m, np.nan)
+    if r == 0:
+        nan = np.full(m, np.nan)
+        return Intervals(d, nan, nan, nan, np.zeros(m, bool), float("nan"), float("nan"))
+    high = np.sort(np.where(undefined, np.inf, ds), axis=0)  # NaN against a "lower" decision
+    low = np.sort(np.where(undefined, -np.inf, ds), axis=0)  # and against a "higher" one
+    level = float(confidence)
+    if multiplicity is Multiplicity.SIMULTANEOUS:
+        lo_v, hi_v = np.where(undefined, np.inf, ds).min(axis=0), np.where(undefined, -np.inf, ds).max(axis=0)
+        spread = usable & ((hi_v > lo_v) | undefined.any(axis=0))
+        kept = spread & _jointly_bounded(undefined, spread, (1.0 - confidence) / 2.0)
+        tail = 0
+        if kept.any():
+            # Resample r lies inside column j's interval with t resamples allowed beyond each bound iff
+            # x <= high[R-1-t] and x >= low[t], i.e. t < #(high >= x) and t < #(low <= x): ties (and +-inf
+            # resamples, which tie at infinity) are inside as long as the bound reaches them.
+            x = np.where(undefined[:, kept], 0.0, ds[:, kept])
+            room = np.minimum(_count_leq(-high[:, kept], -x), _count_leq(low[:, kept], x)) - 1
+            room = np.where(undefined[:, kept], -1, room).min(axis=1)  # (R,) the largest tail keeping r inside
+            # the largest tail with at least a `confidence` share of resamples inside every interval
+            tail = max(0, int(np.sort(room)[int(math.floor((1.0 - confidence) * r + 1e-9))]))
+        level = 1.0 - 2.0 * tail / r
+        usable &= kept | ~spread
+    else:
+        tail = int(math.floor((1.0 - level) / 2.0 * r + 1e-9))  # resamples allowed beyond each bound
+    lo = np.where(usable, low[tail], np.nan)
+    hi = np.where(usable, high[r - 1 - tail], np.nan)
+    valid = usable & (np.isfinite(lo) | np.isfinite(hi))
+    lo, hi = np.where(valid, lo, np.nan), np.where(valid, hi, np.nan)
+    return Intervals(d, lo, hi, boot_sd, valid, float("nan"), level)
+
+
+
 def _jointly_bounded(infinite: NDArrayBool, candidates: NDArrayBool, budget: float) -> NDArrayBool:
     """The candidates kept in a simultaneous family: fewest infinite resamples first, while their union fits.
 
@@ -357,11 +452,16 @@ def _jointly_bounded(infinite: NDArrayBool, candidates: NDArrayBool, budget: flo
 def verdict(lo: float, hi: float, lower_is_better: bool, sufficient: bool = True) -> Verdict:
     """better / worse when the interval on candidate - baseline excludes 0, no_change otherwise.
 
+    A one-sided interval (one bound infinite, from :func:`percentile_intervals`) decides on its finite bound;
+    an interval unbounded on both sides, or NaN, is ``insufficient_data``.
+
     Examples:
         >>> verdict(0.1, 0.3, True).value, verdict(-0.3, -0.1, True).value, verdict(-0.1, 0.2, False).value
         ('worse', 'better', 'no_change')
+        >>> verdict(-math.inf, -2.0, True).value, verdict(-math.inf, 2.0, True).value, verdict(-math.inf, math.inf, True).value
+        ('better', 'no_change', 'insufficient_data')
     """
-    if not sufficient or not (math.isfinite(lo) and math.isfinite(hi)):
+    if not sufficient or math.isnan(lo) or math.isnan(hi) or (math.isinf(lo) and math.isinf(hi)):
         return Verdict.INSUFFICIENT_DATA
     if lo > 0:
         return Verdict.WORSE if lower_is_better else Verdict.BETTER

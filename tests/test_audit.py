@@ -42,6 +42,11 @@ def test_demo_recovers_designed_differences(demo_audit):
         assert v[(metric, "lane_change", None)] == "no_change"
     fde = next(c for c in doc["comparisons"] if c["metric"] == "min_fde_m" and c["scenario"] == "intersection")
     assert fde["diff"] == pytest.approx(-7.7, abs=0.1) and fde["ci"][1] < 0
+    # Box area in the default (simultaneous) mode, percentile rule: v2 smaller at intersections, larger in
+    # roundabouts at alpha 0.2 (every resample agrees in sign), as designed.
+    assert doc["multiplicity"] == "simultaneous"
+    assert v[("box_area_m2", "intersection", 0.2)] == "better" and v[("box_area_m2", "roundabout", 0.2)] == "worse"
+    assert {v[("box_area_m2", "normal_driving", 0.2)], v[("box_area_m2", "lane_change", 0.2)]} <= {"no_change", "insufficient_data"}
     assert not any(c["verdict"] == "fail" for c in doc["comparisons"])  # the copula's coverage is valid for both
     assert doc["unit"] == "agent" and doc["n_units"] == 167 and doc["summary"]["verdict"] == "mixed"
     assert rc == 3  # --fail-on worse: roundabouts got worse

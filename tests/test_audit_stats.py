@@ -12,6 +12,7 @@ from replay.audit_stats import (
     critical_time_from_radii,
     _jointly_bounded,
     prepare_copula,
+    percentile_intervals,
     ratio_means,
     ratio_means_se,
     stratified_unit_weights,
@@ -130,8 +131,13 @@ def test_simultaneous_intervals_are_wider_and_hold_familywise():
         (0.1, 0.2, False, Verdict.BETTER),
         (-0.2, 0.1, True, Verdict.NO_CHANGE),
         (float("nan"), 0.1, True, Verdict.INSUFFICIENT_DATA),
+        (-np.inf, -0.1, True, Verdict.BETTER),
+        (0.1, np.inf, True, Verdict.WORSE),
+        (-np.inf, 0.1, True, Verdict.NO_CHANGE),
+        (-np.inf, np.inf, True, Verdict.INSUFFICIENT_DATA),
     ],
-    ids=["worse", "better", "longer-is-better", "straddles", "nan"],
+    ids=["worse", "better", "longer-is-better", "straddles", "nan", "one-sided-better", "one-sided-worse",
+         "one-sided-straddles", "unbounded"],
 )
 def test_verdict_table(lo, hi, lower, expected):
     assert verdict(lo, hi, lower) is expected
@@ -264,3 +270,108 @@ def test_coverage_shortfall_design_effect_of_clustered_scores():
     _, z1 = coverage_shortfall(np.array([0.86]), np.array([sd]), np.array([0.1]), np.array([1000]), 0.95, np.array([400]))
     _, z0 = coverage_shortfall(np.array([0.86]), np.array([sd]), np.array([0.1]), np.array([1000]), 0.95)
     assert z1[0] == pytest.approx(z0[0], abs=0.02)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Percentile intervals with infinite resamples (box area, critical times)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def test_percentile_interval_orders_infinite_resamples():
+    """+-inf resamples are ordered; NaN (inf - inf) counts against both decisions."""
+    ds = np.concatenate([np.full(5, -np.inf), np.linspace(-10.0, -1.0, 195)])[:, None]  # 2.5 % baseline-infinite
+    iv = percentile_intervals(np.array([-5.0]), ds, 0.95, Multiplicity.PER_COMPARISON)
+    # at most floor(0.025 * 200) = 5 resamples beyond each bound: lo is the 6th smallest, hi the 6th largest
+    assert iv.lo[0] == ds[5, 0] and iv.hi[0] == ds[-6, 0] and iv.valid[0]
+    assert verdict(iv.lo[0], iv.hi[0], True) is Verdict.BETTER
+    more = ds.copy()
+    more[:6] = -np.inf  # 6 infinite resamples: the lower bound is unbounded, "better" still holds
+    iv = percentile_intervals(np.array([-5.0]), more, 0.95, Multiplicity.PER_COMPARISON)
+    assert iv.lo[0] == -np.inf and iv.hi[0] == ds[-6, 0] and verdict(iv.lo[0], iv.hi[0], True) is Verdict.BETTER
+    undefined = ds.copy()
+    undefined[-6:] = np.nan  # 6 undefined resamples count as >= 0 for "better": no upper bound
+    iv = percentile_intervals(np.array([-5.0]), undefined, 0.95, Multiplicity.PER_COMPARISON)
+    assert iv.hi[0] == np.inf or not iv.valid[0]
+    assert verdict(iv.lo[0], iv.hi[0], True) is not Verdict.BETTER
+    zero_ties = ds.copy()
+    zero_ties[-6:] = 0.0  # ties at 0 also count against
+    iv = percentile_intervals(np.array([-5.0]), zero_ties, 0.95, Multiplicity.PER_COMPARISON)
+    assert iv.hi[0] == 0.0 and verdict(iv.lo[0], iv.hi[0], True) is Verdict.NO_CHANGE
+
+
+def test_percentile_simultaneous_holds_familywise_with_infinite_resamples():
+    rng = np.random.default_rng(12)
+    ds = rng.normal(size=(4000, 20))
+    ds[:400, 3] = np.inf  # 10 % infinite: ordered, so still part of the family
+    ds[400:800, 4] = -np.inf
+    ds[:300, 5] = np.nan  # 7.5 % undefined: beyond the family's budget, left out
+    ds[1000:1004, 6] = np.nan  # 0.1 %: kept, and fewer than the 5 resamples allowed beyond each bound
+    sim = percentile_intervals(np.zeros(20), ds, 0.95, Multiplicity.SIMULTANEOUS)
+    per = percentile_intervals(np.zeros(20), ds, 0.95, Multiplicity.PER_COMPARISON)
+    assert not sim.valid[5] and sim.valid[[0, 1, 2, 3, 4, 6]].all()
+    assert sim.hi[3] == np.inf and np.isfinite(sim.lo[3]) and sim.lo[4] == -np.inf and np.isfinite(sim.hi[4])
+    assert 0.995 < sim.per_comparison_level < 0.999 and np.all(sim.hi[[0, 1, 2]] > per.hi[[0, 1, 2]])
+    keep = sim.valid
+    x = ds[:, keep]
+    inside = (x >= sim.lo[None, keep]) & (x <= sim.hi[None, keep])  # a NaN is never inside a finite bound
+    assert inside.all(axis=1).mean() >= 0.95
+
+
+def _synthetic_area_resamples(rng, n_units: int, alpha: float, effect: float, resamples: int = 200):
+    """One synthetic paired calibration: observed and resampled box-area differences of two releases.
+
+    ``n_units`` agents of 1-6 instances, half in D1 and half in D2; one mode, one step; heavy-tailed (t4)
+    errors with a per-agent scale and a component shared by both releases (the same drive); the candidate's
+    errors are ``effect`` times the baseline-like ones. Both are recalibrated per resample by the audit's
+    weighted copula, as in ``replay.audit``, so infinite radii arise as they do there.
+    """
+    sizes = rng.integers(1, 7, n_units)
+    unit = np.repeat(np.arange(n_units), sizes)
+    side = rng.permutation(np.arange(n_units) % 2)
+    scale = np.exp(rng.normal(0, 0.5, n_units))[unit][:, None, None, None]
+    shared = rng.standard_t(4, size=(unit.size, 1, 1, 2))
+    e_a = scale * (0.5 * shared + 0.866 * rng.standard_t(4, size=shared.shape))
+    e_b = effect * scale * (0.5 * shared + 0.866 * rng.standard_t(4, size=shared.shape))
+    w = np.vstack([np.ones(n_units), stratified_unit_weights(side, resamples, rng)])
+    d1, d2, mask = side[unit] == 0, side[unit] == 1, np.ones((unit.size, 1), bool)
+    area = []
+    for e in (e_a, e_b):
+        q = weighted_copula_radii(prepare_copula(e[d1], mask[d1], e[d2], mask[d2]), w[:, unit[d1]], w[:, unit[d2]], (alpha,))
+        with np.errstate(invalid="ignore"):
+            area.append(4.0 * q[:, 0, 0, 0] * q[:, 0, 0, 1])
+    with np.errstate(invalid="ignore"):
+        diff = area[1] - area[0]
+    return diff[0], diff[1:]
+
+
+def _percentile_rates(n_units: int, alpha: float, effect: float, replicates: int, seed: int):
+    rng = np.random.default_rng(seed)
+    reps = [_synthetic_area_resamples(rng, n_units, alpha, effect) for _ in range(replicates)]  # one data set each
+    d = np.array([r[0] for r in reps])
+    ds = np.stack([r[1] for r in reps], axis=1)
+    iv = percentile_intervals(d, ds, 0.95, Multiplicity.PER_COMPARISON)
+    return iv, ds
+
+
+def test_percentile_area_false_rate_with_infinite_radii_is_at_most_nominal():
+    """1000 synthetic A/A calibrations of 80 agents at alpha 0.1: ~6 % of the resampled differences are
+    infinite and ~1 % undefined, as on a demo-sized drive. The false rate of the 95 % percentile rule is at
+    most the top of the 99 % binomial band around 5 % (0.068; measured ~1 %: conservative), while most
+    comparisons stay decidable (the symmetric interval decides far fewer)."""
+    iv, ds = _percentile_rates(80, 0.1, 1.0, 1000, seed=20)
+    assert 0.03 < np.isinf(ds).mean() < 0.15 and np.isnan(ds).mean() > 0.002
+    false = float(((iv.lo > 0) | (iv.hi < 0)).mean())
+    assert false <= 0.068, false
+    assert iv.valid.mean() > 0.75
+    sym = symmetric_intervals(iv.diff, ds, 0.95, Multiplicity.PER_COMPARISON)
+    assert iv.valid.mean() > sym.valid.mean() + 0.1
+
+
+def test_percentile_area_decides_a_real_difference():
+    """Candidate errors 1.5 times larger (area ~2.25 times) with ~6 % infinite resamples: ``worse`` in a
+    good share of 300 replicates (the symmetric interval: far fewer), ``better`` never."""
+    iv, ds = _percentile_rates(80, 0.1, 1.5, 300, seed=21)
+    assert np.isinf(ds).mean() > 0.03
+    sym = symmetric_intervals(iv.diff, ds, 0.95, Multiplicity.PER_COMPARISON)
+    worse, worse_sym = (iv.lo > 0).mean(), (sym.lo > 0).mean()
+    assert worse > 0.2 and worse > 2 * worse_sym and not (iv.hi < 0).any(), (worse, worse_sym)
