@@ -277,7 +277,9 @@ class _Comparison:
     family: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        ci = [_num(self.lo), _num(self.hi)] if math.isfinite(self.lo) and math.isfinite(self.hi) else None
+        # A one-sided interval (an infinite bound, see audit_stats.percentile_intervals) keeps its finite end;
+        # the open end is null.
+        ci = [_num(self.lo), _num(self.hi)] if math.isfinite(self.lo) or math.isfinite(self.hi) else None
         return {
             "metric": self.metric, "scenario": self.scenario, "alpha": self.alpha, "baseline": _num(self.baseline),
             "candidate": _num(self.candidate), "diff": _num(self.diff), "ci": ci, "lower_is_better": self.lower_is_better,

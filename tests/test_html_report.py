@@ -200,6 +200,7 @@ def test_nulls_and_missing_data_render(result):
     base["reliability"]["all"]["0.1"]["d"]["half_width_m"] = [None] * len(base["reliability"]["all"]["0.1"]["d"]["mae_m"])
     r["comparisons"][1].update(baseline=None, diff=None, ci=None, verdict="insufficient_data")
     r["comparisons"][2]["ci"] = [None, float("inf")]
+    r["comparisons"][3]["ci"] = [-14.2, None]  # one-sided: difference >= -14.2
     r["comparisons"][3]["verdict"] = "something_new"  # the audit may add verdicts: neutral style
     # keys the audit adds beyond the contract are shown when present
     r.update(multiplicity="simultaneous", family_confidence=0.95, per_comparison_level=0.99932, n_instances=2709,
@@ -212,7 +213,8 @@ def test_nulls_and_missing_data_render(result):
     assert page.count("<svg") == N_PLOTS
     assert "no data" in page and "B: P, no fit" in page and "q = ∞" in page
     assert 'class="v v-other"' in page and "something_new" in page
-    assert "[—, ∞]" in page
+    assert "[−∞, ∞]" in page  # a null end is the open end of a one-sided interval
+    assert "[−14.2, ∞]" in page
 
 
 def test_result_without_comparisons_or_releases_renders():

@@ -34,7 +34,9 @@ def _fmt(x: Any, digits: int = 3) -> str:
 
 
 def _ci(ci: list[float] | None) -> str:
-    return "–" if ci is None else f"[{_fmt(ci[0])}, {_fmt(ci[1])}]"
+    if ci is None:
+        return "–"
+    return f"[{'-inf' if ci[0] is None else _fmt(ci[0])}, {'inf' if ci[1] is None else _fmt(ci[1])}]"
 
 
 def render_markdown(result: Mapping[str, Any], only_changes: bool = False) -> str:

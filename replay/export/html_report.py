@@ -398,7 +398,9 @@ def fmt_ci(ci: tuple[float | None, float | None] | None) -> str:
     """``[lo, hi]`` for the page, ``—`` without an interval."""
     if ci is None:
         return "—"
-    return f"[{fmt_num(ci[0])}, {fmt_num(ci[1])}]"
+    lo = "−∞" if ci[0] is None else fmt_num(ci[0])
+    hi = "∞" if ci[1] is None else fmt_num(ci[1])
+    return f"[{lo}, {hi}]"
 
 
 def _alpha_text(alpha: float | None) -> str:
