@@ -23,7 +23,7 @@ coverage                held-out units, radii fixed             ``fail`` on a si
                                                                 only the baseline falls short
 box_area_m2             calibration (weighted copula bootstrap)  percentile CI (may be one-sided), only
                                                                 where both coverages are valid
-critical_time_s_s/_d_s  calibration (raw-width bootstrap)        symmetric CI (longer is better)
+critical_time_s_s/_d_s  calibration (raw radii, resampled)       symmetric CI (longer is better)
 ======================  ======================================  =========================================
 
 Exit code: :data:`FAIL_EXIT_CODE` (3) with ``--fail-on worse`` when any verdict is ``worse`` or ``fail``,
@@ -554,14 +554,25 @@ def _calibration_family(a, b, ev_a, ev_b, unit, w, side_inst, alphas, opts, step
             )):
                 q_obs_a = ia.q_s_m if c_i == 0 else ia.q_d_m
                 q_obs_b = ib.q_s_m if c_i == 0 else ib.q_d_m
-                raw_obs = critical_time_from_radii(q_obs_b, c_risk, risk.r, step_s) - critical_time_from_radii(q_obs_a, c_risk, risk.r, step_s)
                 raw_star = critical_time_from_radii(qb[..., c_i], c_risk, risk.r, step_s) - critical_time_from_radii(qa[..., c_i], c_risk, risk.r, step_s)
                 # An infinite radius (a resampled calibration without enough data) is a well-defined width for
                 # the critical time: unreliable at once (risk 1), so such resamples count, at critical time 0,
                 # instead of making the interval unbounded; the area has no such value and stays unbounded.
-                comps.append(_Comparison(metric, lbl, alpha, fit_a, fit_b, False, n_u, not base_note, base_note))
-                stars.append((fit_b - fit_a) + raw_star - raw_obs)
+                # The verdict is on the raw critical times (read off the calibrated radii), the statistic the
+                # bootstrap resamples: centring the raw spread on the fitted difference ignores how unstable
+                # the reliability fits are, and on the demo called an undesigned 4 s lane-change difference
+                # significant. The fitted times are in the note and in ``releases``.
+                raw_a = critical_time_from_radii(q_obs_a, c_risk, risk.r, step_s)
+                raw_b = critical_time_from_radii(q_obs_b, c_risk, risk.r, step_s)
+                fitted = f"fitted: {_fmt_s(fit_a)} -> {_fmt_s(fit_b)} s"
+                comps.append(_Comparison(metric, lbl, alpha, raw_a, raw_b, False, n_u, not base_note,
+                                         f"{base_note}; {fitted}" if base_note else fitted))
+                stars.append(raw_star)
     return comps, np.stack(stars, axis=1), note_all
+
+
+def _fmt_s(t: float) -> str:
+    return f"{t:.1f}" if math.isfinite(t) else "n/a"
 
 
 def _reliability_block(ev: Evaluation, lbl: str, alpha: float) -> dict[str, Any]:

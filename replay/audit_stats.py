@@ -24,9 +24,10 @@ they get their own matrix over all units at once.
   resamples. With unit weights it reproduces ``replay.conformal.calibrate`` exactly (tested). Refitting the
   reliability models per resample (seconds each) is not affordable, so the critical time of a resample is
   read from its raw radii (the risk of ``q_t`` instead of the fitted ``RM(MAE_t)``; an infinite radius has
-  risk 1), and the interval on the fitted critical-time difference is the fitted difference plus the
-  bootstrap deviations of the raw one (a shift, "basic" bootstrap). The raw curve is noisier than the fitted
-  one, so this errs on the wide side. Only the first ``R_cal`` rows of ``W`` are used for these
+  risk 1), and the compared statistic is that raw critical time itself, observed and resampled alike (the
+  fitted times are reported beside it). Centring the raw spread on the fitted difference, as an earlier
+  version did, ignores how unstable the two-segment fits are: on the demo it called an undesigned 4 s
+  lane-change difference significant (fitted 5.6 -> 1.5 s, raw 3.6 -> 3.0 s). Only the first ``R_cal`` rows of ``W`` are used for these
   (:data:`DEFAULT_CAL_RESAMPLES`).
 
 Intervals. For each comparison j the interval is symmetric around the observed difference ``d_j``,

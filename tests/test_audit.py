@@ -47,6 +47,9 @@ def test_demo_recovers_designed_differences(demo_audit):
     assert doc["multiplicity"] == "simultaneous"
     assert v[("box_area_m2", "intersection", 0.2)] == "better" and v[("box_area_m2", "roundabout", 0.2)] == "worse"
     assert {v[("box_area_m2", "normal_driving", 0.2)], v[("box_area_m2", "lane_change", 0.2)]} <= {"no_change", "insufficient_data"}
+    # Nothing was designed to differ in normal driving and lane changes: no verdict there, whatever the metric.
+    undesigned = [c for c in doc["comparisons"] if c["scenario"] in ("normal_driving", "lane_change")]
+    assert undesigned and not [c for c in undesigned if c["verdict"] in ("better", "worse", "fail")]
     assert not any(c["verdict"] == "fail" for c in doc["comparisons"])  # the copula's coverage is valid for both
     assert doc["unit"] == "agent" and doc["n_units"] == 167 and doc["summary"]["verdict"] == "mixed"
     assert rc == 3  # --fail-on worse: roundabouts got worse
