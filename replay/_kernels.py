@@ -325,6 +325,28 @@ def project_in_window(
     return out_s, out_d
 
 
+@_jit_inline
+def _nearest_segment(x, y, ax, ay, ux, uy, length, s0, s1):  # noqa: ANN001, ANN202
+    """Dense search of segments ``s0:s1`` for the one nearest (x, y), clipped at both ends; the first among
+    equals. Returns (segment, squared distance, clipped arc position along it)."""
+    best = np.inf
+    bj = s0
+    btc = np.nan
+    for k in range(s0, s1):
+        wx = x - ax[k]
+        wy = y - ay[k]
+        t = wx * ux[k] + wy * uy[k]
+        tc = min(max(t, 0.0), length[k])
+        a = wx - tc * ux[k]
+        b = wy - tc * uy[k]
+        d2 = a * a + b * b
+        if d2 < best:
+            best = d2
+            bj = k
+            btc = tc
+    return bj, best, btc
+
+
 @_jit
 def _nearest_on_polyline(ax, ay, ux, uy, hi, qx, qy, out_j, out_d2, out_tc):  # noqa: ANN001
     """Dense nearest segment of one lane (``_MapGeometry.nearest_on_lane``'s arithmetic, first among equals)."""
@@ -333,21 +355,7 @@ def _nearest_on_polyline(ax, ay, ux, uy, hi, qx, qy, out_j, out_d2, out_tc):  # 
     for p in range(n):
         x = qx[p]
         y = qy[p]
-        best = np.inf
-        bj = 0
-        btc = np.nan
-        for k in range(m):
-            wx = x - ax[k]
-            wy = y - ay[k]
-            t = wx * ux[k] + wy * uy[k]
-            tc = min(max(t, 0.0), hi[k])
-            a = wx - tc * ux[k]
-            b = wy - tc * uy[k]
-            d2 = a * a + b * b
-            if d2 < best:
-                best = d2
-                bj = k
-                btc = tc
+        bj, best, btc = _nearest_segment(x, y, ax, ay, ux, uy, hi, 0, m)
         out_j[p] = bj
         out_d2[p] = best
         out_tc[p] = btc
@@ -478,21 +486,7 @@ def _lane_candidates(
             y = qy[p]
             if not (y >= ylo and y <= yhi):
                 continue
-            best = np.inf
-            bj = 0
-            btc = np.nan
-            for k in range(s0, s1):
-                wx = x - ax[k]
-                wy = y - ay[k]
-                t = wx * ux[k] + wy * uy[k]
-                tc = min(max(t, 0.0), length[k])
-                a = wx - tc * ux[k]
-                b = wy - tc * uy[k]
-                d2 = a * a + b * b
-                if d2 < best:
-                    best = d2
-                    bj = k
-                    btc = tc
+            bj, best, btc = _nearest_segment(x, y, ax, ay, ux, uy, length, s0, s1)
             out_pt[n] = p
             out_lane[n] = i
             out_seg[n] = bj
