@@ -355,7 +355,7 @@ def test_predicting_twice_into_the_same_topic_is_refused(capsys, tiny_log, tmp_p
     first = tmp_path / "once.mcap"
     assert invoke(capsys, ["predict", str(tiny_log), "-o", str(first), "--model", "cv"])[0] == 0
     code, _, err = invoke(capsys, ["predict", str(first), "-o", str(tmp_path / "twice.mcap"), "--model", "cv"])
-    assert code == 1 and "already has a channel /prediction/baseline_cv" in err
+    assert code == 1 and "already has a /prediction/baseline_cv channel" in err
 
 
 def test_output_cannot_overwrite_the_input(capsys, tiny_log):

@@ -37,18 +37,18 @@ from typing import Any
 
 import numpy as np
 import orjson
-from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from replay import __version__
 from replay.config import to_jsonable
 from replay.conformal import CalibrationFile
-from replay.errors import CalibrationError, InputError, LogFormatError
+from replay.errors import CalibrationError
 from replay.evaluation import ALL_LABELS, Evaluation
 from replay.export.frames import AnnotatedBatch, display_alpha, iter_annotated
 from replay.io.aligned_store import read_columns
 from replay.io.atomic import atomic_path
-from replay.io.mcap_source import DAMAGE_ERRORS, ReadReport, check_mcap_file, iter_all_records_for_copy
+from replay.io.mcap_copy import Item, RecordCopier
+from replay.io.mcap_source import ReadReport, check_mcap_file
 from replay.io.native_writer import INDEXES
 from replay.io.packed import pack
 from replay.io.schemas import schema_bytes
@@ -475,9 +475,9 @@ def prediction_period_ns(store: Path) -> int | None:
 # Merge machinery
 # ----------------------------------------------------------------------------------------------------------
 
-# Items of every source: (log_time, source rank, seq, channel key, publish_time, sequence, data). The first
-# three are unique together, so the merge never compares the rest.
-_Item = tuple[int, int, int, int, int, int, bytes]
+# Items of every source: (log_time, source rank, seq, channel key, publish_time, sequence, data); see
+# replay.io.mcap_copy. The original messages are rank 0, the annotations rank 1 and up.
+_Item = Item
 
 
 def reorder_window(
@@ -500,88 +500,6 @@ def reorder_window(
             yield out
     while heap:
         yield heapq.heappop(heap)
-
-
-class _OriginalCopier:
-    """Streams the input's records in file order: registers schemas and channels, writes attachments and
-    metadata as they come, and yields messages as merge items (channel key = the output channel id)."""
-
-    def __init__(self, path: Path, writer_factory: Callable[[str], Writer], report: AnnotateReport) -> None:
-        self._path = path
-        self._report = report
-        self._records = iter_all_records_for_copy(path)
-        first = self._next()
-        if not isinstance(first, Header):
-            raise LogFormatError(f"{path}: the first record is {type(first).__name__}, not an MCAP header")
-        self.profile = first.profile
-        self.writer = writer_factory(first.profile)
-        self._schemas: dict[int, int] = {}
-        self._channels: dict[int, int] = {}
-        self.start_ns: int | None = None
-
-    def _next(self) -> object | None:
-        try:
-            return next(self._records)
-        except StopIteration:
-            return None
-        except DAMAGE_ERRORS as exc:
-            # A truncated recording: keep every complete chunk already copied (DESIGN "Reading").
-            self._report.truncated = True
-            self._report.warnings.append(
-                f"{self._path}: damaged or truncated ({type(exc).__name__}: {exc}); copied the "
-                f"{self._report.original_messages} messages before the damage"
-            )
-            return None
-
-    def _schema_id(self, old: int, channel: Channel) -> int:
-        if old == 0:
-            return 0
-        try:
-            return self._schemas[old]
-        except KeyError:
-            raise LogFormatError(
-                f"{self._path}: channel {channel.id} ({channel.topic}) refers to schema {old}, which no earlier "
-                "record defines; the file is not a valid MCAP"
-            ) from None
-
-    def messages(self) -> Iterator[_Item]:
-        """Merge items of the original messages, in file order."""
-        w = self.writer
-        seq = 0
-        new_topics = {topic for topic, _ in NEW_CHANNELS}
-        while True:
-            rec = self._next()
-            if rec is None or isinstance(rec, (DataEnd, Footer)):
-                return  # the summary section only repeats what the data section defined
-            if isinstance(rec, Message):
-                cid = self._channels.get(rec.channel_id)
-                if cid is None:
-                    raise LogFormatError(
-                        f"{self._path}: message at log time {rec.log_time} on channel {rec.channel_id}, which no "
-                        "earlier record defines; the file is not a valid MCAP"
-                    )
-                if self.start_ns is None or rec.log_time < self.start_ns:
-                    self.start_ns = rec.log_time
-                self._report.original_messages += 1
-                yield (rec.log_time, 0, seq, cid, rec.publish_time, rec.sequence, rec.data)
-                seq += 1
-            elif isinstance(rec, Schema):
-                if rec.id not in self._schemas:
-                    self._schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-            elif isinstance(rec, Channel):
-                if rec.id not in self._channels:
-                    if rec.topic in new_topics:
-                        raise InputError(
-                            f"{self._path}: already has a {rec.topic} channel (an annotated log?); annotate the "
-                            "original recording instead"
-                        )
-                    sid = self._schema_id(rec.schema_id, rec)
-                    self._channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sid, dict(rec.metadata))
-            elif isinstance(rec, Attachment):
-                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
-            elif isinstance(rec, Metadata):
-                w.add_metadata(rec.name, dict(rec.metadata))
-            # Message indexes, chunk indexes and statistics are rebuilt by the writer.
 
 
 def _annotation_items(
@@ -748,7 +666,10 @@ def write_annotated_mcap(
             w.start(profile=profile, library=f"uqreplay {__version__}")
             return w
 
-        copier = _OriginalCopier(input_path, make_writer, rep)
+        copier = RecordCopier(
+            input_path, make_writer, {topic for topic, _ in NEW_CHANNELS},
+            "an annotated log? annotate the original recording instead",
+        )
         w = copier.writer
         sources: list[Iterator[_Item]] = [reorder_window(copier.messages(), window_messages)]
         for rank, key in enumerate(sorted(result.evaluations), start=1):
@@ -796,6 +717,14 @@ def write_annotated_mcap(
             if key not in new_ids:
                 new_channel(key)  # present even when no frame was annotated
         start_ns = copier.start_ns or 0
+        rep.original_messages = copier.original_messages
+        if copier.damage:
+            # A truncated recording: keep every complete chunk already copied (DESIGN "Reading").
+            rep.truncated = True
+            rep.warnings.append(
+                f"{input_path}: damaged or truncated ({copier.damage}); copied the {copier.original_messages} "
+                "messages before the damage"
+            )
         w.add_metadata(METADATA_NAME, _metadata(result, alphas, input_path))
         w.add_attachment(0, start_ns, ATTACHMENT_NAME, ATTACHMENT_MEDIA_TYPE, calibration_bytes(result))
         w.finish()
