@@ -17,7 +17,6 @@ import orjson
 import pytest
 from jsonschema import Draft202012Validator
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
