@@ -24,7 +24,7 @@ from replay.io.aligned_store import AlignedWriter, StoreMeta, iter_rows, read_co
 from replay.io.log import LogContents, iter_prediction_batches, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
 from replay.model import (
-    SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, PredictorId, ScenarioClass, ScenarioTags,
+    SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, PredictorId, ScenarioClass, ScenarioTags, Tracks,
 )
 from replay.reliability import DEFAULT_FAMILIES, Family, RiskConfig
 from replay.scenarios import ScenarioMap, classes_from_map, classes_from_tags
@@ -79,7 +79,7 @@ def align_batch(
     Returns:
         the :class:`Aligned` batch, and (B,) bool marking instances dropped for NaN or infinite coordinates.
     """
-    obs = align(contents.tracks, batch, cfg.max_gap_s)
+    obs = align(_tracks_for(batch, contents, cfg.max_gap_s), batch, cfg.max_gap_s)
     mask = batch.mode_mask
     # NaN or infinite coordinates in an existing mode drop the instance (counted, never silent).
     nonfinite = ~np.all(np.isfinite(batch.xy_m) | ~mask[:, :, None, None], axis=(1, 2, 3))
@@ -109,6 +109,18 @@ def align_batch(
         route_id=fr.route_id,
     )
     return aligned, nonfinite
+
+
+def _tracks_for(batch: PredictionBatch, contents: LogContents, max_gap_s: float) -> Tracks:
+    """The tracks alignment needs for ``batch``: the observations from its first t0 to its last step, widened
+    by the largest gap interpolation may bridge (an observation farther out cannot bracket a step)."""
+    if batch.num_instances == 0:
+        return contents.track_source.window(0, -1)
+    times = batch.step_times_ns()
+    gap = int(round(max_gap_s * 1e9))
+    lo = min(int(batch.t0_ns.min()), int(times.min())) - gap
+    hi = max(int(batch.t0_ns.max()), int(times.max())) + gap
+    return contents.track_source.window(lo, hi)
 
 
 def _classify(

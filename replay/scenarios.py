@@ -85,6 +85,21 @@ class ScenarioMap:
         return cls(given + DEFAULT_PATTERNS)
 
 
+_TAG_CODES: list[tuple[ScenarioTags, ScenarioMap, NDArrayInt, NDArrayInt]] = []
+
+
+def _tag_codes(tags: ScenarioTags, scenario_map: ScenarioMap) -> tuple[NDArrayInt, NDArrayInt]:
+    """(G,) class and priority of each tag; the last log's are kept (every batch of a pass asks again)."""
+    if _TAG_CODES and _TAG_CODES[0][0] is tags and _TAG_CODES[0][1] is scenario_map:
+        return _TAG_CODES[0][2], _TAG_CODES[0][3]
+    names, inverse = np.unique(tags.type_name, return_inverse=True)
+    name_cls = np.array([int(scenario_map.classify(str(n))) for n in names], dtype=np.int64)
+    name_prio = np.array([PRIORITY[ScenarioClass(c)] for c in name_cls], dtype=np.int64)
+    codes = (name_cls[inverse], name_prio[inverse])
+    _TAG_CODES[:] = [(tags, scenario_map, *codes)]
+    return codes
+
+
 def classes_from_tags(
     tags: ScenarioTags, scenario_map: ScenarioMap, agent_id: np.ndarray, t0_ns: NDArrayInt
 ) -> tuple[NDArrayInt, NDArrayBool]:
@@ -105,9 +120,7 @@ def classes_from_tags(
     cls = np.full(b, int(ScenarioClass.NORMAL_DRIVING), dtype=np.int64)
     if len(tags) == 0:
         return cls.astype(np.int8), np.zeros(b, dtype=bool)
-    names, inverse = np.unique(tags.type_name, return_inverse=True)
-    tag_cls = np.array([int(scenario_map.classify(str(n))) for n in names], dtype=np.int64)[inverse]
-    tag_prio = np.array([PRIORITY[ScenarioClass(c)] for c in tag_cls], dtype=np.int64)
+    tag_cls, tag_prio = _tag_codes(tags, scenario_map)
     agent_id = np.asarray(agent_id).astype(str)
     # One vectorised pass per tag that overlaps the batch's time range: a batch spans seconds, so only the
     # few tags of those seconds are visited, however long the log.

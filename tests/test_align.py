@@ -84,15 +84,15 @@ def test_start_state_at_t0():
 # ------------------------------------------------------------------------------------------------------
 
 
-def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Rows collected across several small blocks build the same Tracks as the packed float32 values say;
-    a hand-written message with nested float64 arrays keeps its float64 precision (the column is widened)."""
+def _blocked_accumulator(monkeypatch: pytest.MonkeyPatch, spill: bool):  # noqa: ANN202
+    """7 frames of 3 agents in blocks of 4 rows, then a hand-written float64 message; and the frames."""
     import orjson
 
     from replay.io import native
+    from replay.io.row_blocks import RowBlocks
 
-    monkeypatch.setattr(native._RowBlocks, "BLOCK_ROWS", 4)
-    acc = native.TracksAccumulator()
+    monkeypatch.setattr(RowBlocks, "BLOCK_ROWS", 4)
+    acc = native.TracksAccumulator(spill=spill)
     rng = np.random.default_rng(0)
     frames = []
     for i in range(7):  # 3 agents per frame, the same list each time, then a new agent
@@ -106,6 +106,15 @@ def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.Monke
         acc.add(native.RawMessage("/tracks", 0, data))
     nested = orjson.dumps({"stamp_ns": 2_000, "ids": ["a"], "category": ["car"], "xy_m": [[0.1, 1.0 / 3.0]]})
     acc.add(native.RawMessage("/tracks", 0, nested))
+    return acc, frames
+
+
+@pytest.mark.parametrize("spill", [False, True], ids=["in-memory", "spilled"])
+def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.MonkeyPatch, spill: bool) -> None:
+    """Rows collected across several small blocks (kept or spilled to disk) build the same Tracks as the packed
+    float32 values say; a hand-written message with nested float64 arrays keeps its float64 precision (the
+    column is widened, blocks spilled before it included)."""
+    acc, frames = _blocked_accumulator(monkeypatch, spill)
     tr = acc.build()
     assert acc.messages == 8
     assert tr.agent_ids.tolist() == ["a", "b", "c", "d"]
@@ -116,3 +125,43 @@ def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.Monke
     assert tr.xy_m[7].tolist() == [0.1, 1.0 / 3.0]  # not rounded to float32
     assert tr.t_ns[a_rows].tolist() == [1_000 + i * 100 for i in range(7)] + [2_000]
     assert np.isnan(tr.heading_rad[7]) and tr.is_ego.tolist() == [True, False, False, False]
+
+
+def test_track_windows_are_the_whole_tracks_cut_to_the_window(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A window lists every agent at its index in the whole tracks, with exactly the rows observed in it."""
+    acc, _ = _blocked_accumulator(monkeypatch, spill=True)
+    whole = acc.build()
+    window = acc.windows()
+    for lo, hi in [(1_150, 1_450), (1_000, 1_000), (1_550, 2_000), (0, 10_000), (3_000, 4_000)]:
+        w = window(lo, hi)
+        assert w.agent_ids.tolist() == whole.agent_ids.tolist() == ["a", "b", "c", "d"]
+        for a in range(whole.num_agents):
+            rows = slice(whole.offsets[a], whole.offsets[a + 1])
+            inside = (whole.t_ns[rows] >= lo) & (whole.t_ns[rows] <= hi)
+            got = slice(w.offsets[a], w.offsets[a + 1])
+            np.testing.assert_array_equal(w.t_ns[got], whole.t_ns[rows][inside])
+            np.testing.assert_array_equal(w.xy_m[got], whole.xy_m[rows][inside])
+    assert window(3_000, 4_000).t_ns.size == 0
+    assert window(1_900, 2_100).xy_m.tolist() == [[0.1, 1.0 / 3.0]]  # the widened float64 row, exact
+    acc.close()
+
+
+def test_pass_aligns_against_windows_as_against_the_whole_tracks(demo_log, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The streaming pass aligns each batch against the tracks of its window (spilled in blocks of 4096 rows
+    here): the observed futures, start states and agent indices equal those against the whole tracks."""
+    from replay.config import ReadConfig
+    from replay.io.log import iter_prediction_batches, read_log
+    from replay.io.row_blocks import RowBlocks
+    from replay.pipeline import _tracks_for
+
+    monkeypatch.setattr(RowBlocks, "BLOCK_ROWS", 4096)
+    cfg = ReadConfig()
+    contents = read_log(demo_log, cfg)
+    batches = [b for _, b in iter_prediction_batches(contents, cfg)]
+    windowed = [align(_tracks_for(b, contents, cfg.max_gap_s), b, cfg.max_gap_s) for b in batches]
+    whole = [align(contents.tracks, b, cfg.max_gap_s) for b in batches]
+    assert sum(b.num_instances for b in batches) > 1_000
+    assert sum(int(o.gt_valid.sum()) for o in whole) > 0
+    for w, f in zip(windowed, whole):
+        for name in ("agent_index", "gt_xy_m", "gt_valid", "completeness", "start_xy_m", "start_heading_rad"):
+            np.testing.assert_array_equal(getattr(w, name), getattr(f, name), err_msg=name)

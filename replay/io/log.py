@@ -16,7 +16,7 @@ without ``--map`` gives a warning, and the run goes on without a map.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +33,34 @@ TRACK_SCHEMAS = f"{native.SCHEMA_TRACKS} or autoware_perception_msgs/msg/Tracked
 PREDICTION_SCHEMAS = f"{native.SCHEMA_PREDICTIONS} or autoware_perception_msgs/msg/PredictedObjects"
 
 
+class TrackSource:
+    """A log's tracks, whole or by time window.
+
+    Native tracks are spilled to an anonymous temporary file while they are read (see
+    :mod:`replay.io.row_blocks`): the streaming pass aligns each batch against the window of its own seconds,
+    so its memory does not grow with the log. The whole :class:`Tracks` is built on first use of
+    :meth:`full` (the exporters draw the drive) and kept. Without windows (Autoware tracks, which are held in
+    memory) a window is the whole tracks.
+    """
+
+    def __init__(self, build: Callable[[], Tracks], window: Callable[[int, int], Tracks] | None = None) -> None:
+        self._build = build
+        self._window = window
+        self._full: Tracks | None = None
+
+    def full(self) -> Tracks:
+        """Every agent's whole track."""
+        if self._full is None:
+            self._full = self._build()
+        return self._full
+
+    def window(self, t_lo_ns: int, t_hi_ns: int) -> Tracks:
+        """The observations in [t_lo_ns, t_hi_ns], every agent listed with its index in :meth:`full`."""
+        if self._window is None or self._full is not None:
+            return self.full()
+        return self._window(t_lo_ns, t_hi_ns)
+
+
 @dataclass
 class LogContents:
     """The small channels of a log, and what is needed to stream its predictions."""
@@ -40,10 +68,15 @@ class LogContents:
     path: Path
     channels: list[ChannelInfo]
     lane_map: LaneMap | None
-    tracks: Tracks
+    track_source: TrackSource
     tags: ScenarioTags
     report: ReadReport
     warnings: list[str] = field(default_factory=list)
+
+    @property
+    def tracks(self) -> Tracks:
+        """Every agent's whole track (built on first use)."""
+        return self.track_source.full()
 
     @property
     def prediction_channels(self) -> list[ChannelInfo]:
@@ -97,7 +130,7 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
             report.warn(f"{path}: --topic {role.value}={topic}: the log has no channel {topic}; {_found(channels)}")
     small = {c.topic: c for c in channels if c.role in (Role.MAP, Role.TRACKS, Role.SCENARIO, Role.EGO)}
     use_log_time = cfg.time_source is TimeSource.LOG
-    acc = native.TracksAccumulator(use_log_time=use_log_time)
+    acc = native.TracksAccumulator(use_log_time=use_log_time, spill=True)
     aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
     decoders = _Decoders()
     map_msgs: list[native.RawMessage] = []
@@ -127,8 +160,11 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
         elif role is Role.SCENARIO:
             tag_msgs.append(raw)
     lane_map = _load_map(path, map_msgs, aw_map, cfg, report)
-    tracks = _merge_tracks(acc.build(), aw_tracks.build() if aw_tracks.num_rows else None)
-    if tracks.t_ns.size == 0:
+    if aw_tracks.num_rows:  # Autoware tracks are held in memory: no windows
+        source = TrackSource(lambda: _merge_tracks(acc.build(), aw_tracks.build()))
+    else:
+        source = TrackSource(acc.build, acc.windows())
+    if acc.rows + aw_tracks.num_rows == 0:
         raise MissingChannelError(
             f"{path}: track channel {tracks_ch[0].topic} has no readable messages; "
             "check the recording or name another with --topic tracks=NAME"
@@ -140,7 +176,7 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
         path=path,
         channels=channels,
         lane_map=lane_map,
-        tracks=tracks,
+        track_source=source,
         tags=native.decode_scenario_tags(tag_msgs),
         report=report,
         warnings=list(report.warnings),

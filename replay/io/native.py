@@ -6,7 +6,7 @@ numpy. Decoders raise :class:`~replay.errors.LogFormatError` naming the topic, t
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,7 +15,9 @@ import orjson
 
 from replay.errors import LogFormatError
 from replay.io.packed import PackedError, pack, unpack
+from replay.io.row_blocks import RowBlocks
 from replay.model import LaneMap, PredictionBatch, PredictorId, ScenarioTags, Tracks
+from replay.typing import NDArrayInt
 
 SCHEMA_LANE_MAP = "uqreplay.LaneMap"
 SCHEMA_TRACKS = "uqreplay.TrackedObjects"
@@ -104,61 +106,6 @@ def decode_lane_map(msg: RawMessage) -> LaneMap:
         raise LogFormatError(f"{_where(msg)}: {exc}") from None
 
 
-class _RowBlocks:
-    """Rows appended into preallocated blocks: no small array per message, and one copy at the end.
-
-    A long log's tracks are millions of rows arriving a few dozen per message. Lists of per-message arrays
-    cost ~100 bytes of object overhead per array and a full second copy when concatenated; blocks of
-    :data:`BLOCK_ROWS` rows cost neither (the last block is trimmed).
-    """
-
-    BLOCK_ROWS = 1 << 16
-
-    def __init__(self, columns: dict[str, tuple[tuple[int, ...], np.dtype | type]]) -> None:
-        self._spec = columns
-        self._full: list[dict[str, np.ndarray]] = []
-        self._cur: dict[str, np.ndarray] | None = None
-        self._used = 0
-        self.rows = 0
-
-    def _new_block(self, at_least: int) -> None:
-        if self._cur is not None:
-            self._full.append({k: v[: self._used] for k, v in self._cur.items()})
-        n = max(self.BLOCK_ROWS, at_least)
-        self._cur = {k: np.empty((n, *shape), dtype=dt) for k, (shape, dt) in self._spec.items()}
-        self._used = 0
-
-    def widen(self, name: str, values: np.ndarray) -> None:
-        """Store column ``name`` as float64 from now on if ``values`` are not exact in its float32 (hand-written
-        nested arrays, float64 packed arrays)."""
-        shape, dt = self._spec[name]
-        if dt == np.float64 or np.array_equal(values.astype(dt), values, equal_nan=True):
-            return
-        self._spec[name] = (shape, np.float64)
-        self._full = [{**b, name: b[name].astype(np.float64)} for b in self._full]
-        if self._cur is not None:
-            self._cur[name] = self._cur[name].astype(np.float64)
-
-    def append(self, n: int) -> dict[str, np.ndarray]:
-        """Reserve ``n`` rows; returns a view per column to fill."""
-        if self._cur is None or self._used + n > next(iter(self._cur.values())).shape[0]:
-            self._new_block(n)
-        a = self._used
-        self._used += n
-        self.rows += n
-        return {k: v[a : a + n] for k, v in self._cur.items()}
-
-    def column(self, name: str) -> np.ndarray:
-        """Every row of one column, in order (one array)."""
-        parts = [b[name] for b in self._full]
-        if self._cur is not None:
-            parts.append(self._cur[name][: self._used])
-        if not parts:
-            shape, dt = self._spec[name]
-            return np.empty((0, *shape), dtype=dt)
-        return parts[0].copy() if len(parts) == 1 else np.concatenate(parts)
-
-
 class TracksAccumulator:
     """Collects ``uqreplay.TrackedObjects`` messages, then builds :class:`Tracks` once.
 
@@ -167,12 +114,13 @@ class TracksAccumulator:
     preallocated blocks. About 40 bytes per observation, against 56 in the built :class:`Tracks`.
     """
 
-    def __init__(self, use_log_time: bool = False) -> None:
+    def __init__(self, use_log_time: bool = False, spill: bool = False) -> None:
         self._use_log_time = use_log_time
         f32 = np.float32
-        self._rows = _RowBlocks(
+        self._rows = RowBlocks(
             {"id": ((), np.int32), "t": ((), np.int64), "xy": ((2,), f32), "yaw": ((), f32), "v": ((2,), f32),
-             "size": ((2,), f32), "cat": ((), np.int16)}
+             "size": ((2,), f32), "cat": ((), np.int16)},
+            time_column="t", spill=spill,
         )
         # Agent ids and categories become small integer codes as they arrive: one string per agent, not
         # one per observation, keeps a long log's tracks compact while they are collected.
@@ -233,6 +181,33 @@ class TracksAccumulator:
             self._ego.add(str(obj["ego_id"]))
         self.messages += 1
 
+    @property
+    def rows(self) -> int:
+        """Observation rows collected so far."""
+        return self._rows.rows
+
+    def _names(self) -> tuple[np.ndarray, NDArrayInt]:
+        """Agent ids in sorted order (as Tracks keeps them), and the rank of each arrival code in it."""
+        names = np.array(list(self._id_code), dtype=str)
+        order = np.argsort(names, kind="stable")
+        rank = np.empty(order.size, dtype=np.int64)
+        rank[order] = np.arange(order.size)
+        return names[order], rank
+
+    def _tracks(self, names: np.ndarray, rank: NDArrayInt, cols: dict[str, np.ndarray]) -> Tracks:
+        cat_names = np.array(list(self._cat_code) or ["unknown"], dtype=str)
+        if cols["t"].size == 0:  # no row: every agent with an empty track
+            a = names.shape[0]
+            return Tracks(
+                agent_ids=names, category=np.full(a, "unknown"), is_ego=np.isin(names, np.array(sorted(self._ego), dtype=str)),
+                size_m=np.full((a, 2), np.nan), offsets=np.zeros(a + 1, np.int64), agent_index=np.zeros(0, np.int64),
+                t_ns=np.zeros(0, np.int64), xy_m=np.zeros((0, 2)), heading_rad=np.zeros(0), velocity_m_per_s=np.zeros((0, 2)),
+            )
+        return Tracks.from_coded_rows(
+            names, rank[cols["id"]], cols["t"], cols["xy"], cols["yaw"], cols["v"], cols["size"],
+            cat_names[cols["cat"]], ego_ids=frozenset(self._ego),
+        )
+
     def build(self) -> Tracks:
         """All rows as :class:`Tracks`, sorted by (agent, t)."""
         if self._rows.rows == 0:
@@ -240,24 +215,22 @@ class TracksAccumulator:
                 np.zeros(0, str), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
                 np.zeros((0, 2)), np.zeros(0, str),
             )
-        # Renumber agents in sorted-id order, as Tracks keeps them.
-        names = np.array(list(self._id_code), dtype=str)
-        order = np.argsort(names, kind="stable")
-        rank = np.empty(order.size, dtype=np.int64)
-        rank[order] = np.arange(order.size)
-        cat_names = np.array(list(self._cat_code), dtype=str)
-        col = self._rows.column
-        return Tracks.from_coded_rows(
-            names[order],
-            rank[col("id")],
-            col("t"),
-            col("xy"),
-            col("yaw"),
-            col("v"),
-            col("size"),
-            cat_names[col("cat")],
-            ego_ids=frozenset(self._ego),
-        )
+        names, rank = self._names()
+        return self._tracks(names, rank, {n: self._rows.column(n) for n in ("id", "t", "xy", "yaw", "v", "size", "cat")})
+
+    def windows(self) -> Callable[[int, int], Tracks]:
+        """A function of (t_lo, t_hi) giving the :class:`Tracks` of the rows observed in [t_lo, t_hi].
+
+        Every window lists every agent collected so far, in the order :meth:`build` gives them (so an agent's
+        index is the same in every window and in the whole log); agents not observed in the window have
+        empty tracks. Call it once every message is added.
+        """
+        names, rank = self._names()
+        return lambda t_lo, t_hi: self._tracks(names, rank, self._rows.select(t_lo, t_hi))
+
+    def close(self) -> None:
+        """Delete the spilled rows."""
+        self._rows.close()
 
 
 def decode_scenario_tags(msgs: Sequence[RawMessage]) -> ScenarioTags:

@@ -1,0 +1,158 @@
+"""Observation rows appended into preallocated blocks, full blocks spilled to an anonymous temporary file.
+
+A long log's tracks are millions of rows arriving a few dozen per message. Lists of per-message arrays cost
+~100 bytes of object overhead per array and a full second copy when concatenated; blocks of
+:data:`RowBlocks.BLOCK_ROWS` rows cost neither. With ``spill=True`` every full block goes to an unnamed
+temporary file (deleted by the OS when it is closed or the process ends, so nothing is left behind), and only
+its time range stays in memory: memory is one block, however long the log. :meth:`RowBlocks.select` reads back
+the rows of a time window (the streaming pass aligns each prediction batch against the tracks of its own
+seconds); :meth:`RowBlocks.column` reads back every row (the exporters draw the whole drive).
+
+Rows keep their arrival order in every read: a duplicated (agent, t) row resolves the same way in a window
+as in the whole log.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from typing import BinaryIO
+
+import numpy as np
+
+ColumnSpec = dict[str, tuple[tuple[int, ...], np.dtype | type]]
+
+
+@dataclass(frozen=True)
+class _Spilled:
+    """One block on disk: where each column is, its dtype when written, and the block's time range."""
+
+    rows: int
+    offsets: dict[str, int]
+    dtypes: dict[str, np.dtype]
+    t_min: int
+    t_max: int
+
+
+class RowBlocks:
+    """Columns of rows appended in blocks; full blocks in memory, or spilled to disk with ``spill``.
+
+    Args:
+        columns: name -> (per-row shape, dtype).
+        time_column: the int64 column whose range is kept per block (required for :meth:`select`).
+        spill: write full blocks to an anonymous temporary file instead of keeping them.
+    """
+
+    BLOCK_ROWS = 1 << 16
+
+    def __init__(self, columns: ColumnSpec, time_column: str | None = None, spill: bool = False) -> None:
+        self._spec = dict(columns)
+        self._time = time_column
+        self._full: list[dict[str, np.ndarray]] = []
+        self._spilled: list[_Spilled] = []
+        self._file: BinaryIO | None = tempfile.TemporaryFile(prefix="uqreplay-rows-") if spill else None
+        self._cur: dict[str, np.ndarray] | None = None
+        self._used = 0
+        self.rows = 0
+
+    def _new_block(self, at_least: int) -> None:
+        if self._cur is not None and self._used:
+            done = {k: v[: self._used] for k, v in self._cur.items()}
+            if self._file is None:
+                self._full.append(done)
+            else:
+                self._spill(done)
+        n = max(self.BLOCK_ROWS, at_least)
+        self._cur = {k: np.empty((n, *shape), dtype=dt) for k, (shape, dt) in self._spec.items()}
+        self._used = 0
+
+    def _spill(self, block: dict[str, np.ndarray]) -> None:
+        f = self._file
+        f.seek(0, 2)
+        offsets = {}
+        for name, arr in block.items():
+            offsets[name] = f.tell()
+            f.write(np.ascontiguousarray(arr).data)
+        t = block[self._time] if self._time else np.zeros(1, np.int64)
+        n = next(iter(block.values())).shape[0]
+        self._spilled.append(
+            _Spilled(n, offsets, {k: v.dtype for k, v in block.items()}, int(t.min()), int(t.max()))
+        )
+
+    def widen(self, name: str, values: np.ndarray) -> None:
+        """Store column ``name`` as float64 from now on if ``values`` are not exact in its float32 (hand-written
+        nested arrays, float64 packed arrays). Earlier blocks are widened when read (exactly)."""
+        shape, dt = self._spec[name]
+        if dt == np.float64 or np.array_equal(values.astype(dt), values, equal_nan=True):
+            return
+        self._spec[name] = (shape, np.float64)
+        self._full = [{**b, name: b[name].astype(np.float64)} for b in self._full]
+        if self._cur is not None:
+            self._cur[name] = self._cur[name].astype(np.float64)
+
+    def append(self, n: int) -> dict[str, np.ndarray]:
+        """Reserve ``n`` rows; returns a view per column to fill."""
+        if self._cur is None or self._used + n > next(iter(self._cur.values())).shape[0]:
+            self._new_block(n)
+        a = self._used
+        self._used += n
+        self.rows += n
+        return {k: v[a : a + n] for k, v in self._cur.items()}
+
+    def _read(self, block: _Spilled, name: str) -> np.ndarray:
+        shape, dt = self._spec[name]
+        arr = np.empty((block.rows, *shape), dtype=block.dtypes[name])
+        self._file.seek(block.offsets[name])
+        if self._file.readinto(memoryview(arr).cast("B")) != arr.nbytes:
+            raise OSError(f"the temporary track store is short at byte {block.offsets[name]}")
+        return arr.astype(dt, copy=False)
+
+    def _blocks(self, names: tuple[str, ...], t_lo: int | None = None, t_hi: int | None = None):  # noqa: ANN202
+        """Yield each block's columns ``names`` (in arrival order), only blocks meeting [t_lo, t_hi] if given."""
+        window = t_lo is not None
+        for b in self._spilled:
+            if window and (b.t_max < t_lo or b.t_min > t_hi):
+                continue
+            yield {n: self._read(b, n) for n in names}
+        for b in self._full:
+            yield {n: b[n] for n in names}
+        if self._cur is not None and self._used:
+            yield {n: self._cur[n][: self._used] for n in names}
+
+    def _empty(self, name: str) -> np.ndarray:
+        shape, dt = self._spec[name]
+        return np.empty((0, *shape), dtype=dt)
+
+    def column(self, name: str) -> np.ndarray:
+        """Every row of one column, in order (one array)."""
+        parts = [b[name].astype(self._spec[name][1], copy=False) for b in self._blocks((name,))]
+        if not parts:
+            return self._empty(name)
+        return parts[0].copy() if len(parts) == 1 else np.concatenate(parts)
+
+    def select(self, t_lo: int, t_hi: int, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """The rows whose time is in [t_lo, t_hi], in arrival order, for columns ``names`` (all if None)."""
+        if self._time is None:
+            raise ValueError("RowBlocks.select needs a time column")
+        names = tuple(self._spec) if names is None else names
+        want = names if self._time in names else (*names, self._time)
+        parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
+        for b in self._blocks(want, t_lo, t_hi):
+            t = b[self._time]
+            keep = (t >= t_lo) & (t <= t_hi)
+            if keep.all():
+                for n in names:
+                    parts[n].append(b[n])
+            elif keep.any():
+                for n in names:
+                    parts[n].append(b[n][keep])
+        return {
+            n: (np.concatenate(p).astype(self._spec[n][1], copy=False) if p else self._empty(n))
+            for n, p in parts.items()
+        }
+
+    def close(self) -> None:
+        """Delete the spill file (also done by the OS when the process ends)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
