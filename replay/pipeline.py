@@ -23,6 +23,7 @@ from replay.evaluation import CalibrationConfig, Evaluation, Instances, evaluate
 from replay.io.aligned_store import AlignedWriter, StoreMeta, iter_rows, read_columns
 from replay.io.log import LogContents, iter_prediction_batches, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
+from replay.io.prefetch import prefetched
 from replay.model import (
     SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, PredictorId, ScenarioClass, ScenarioTags, Tracks,
 )
@@ -173,7 +174,7 @@ def run_alignment(
     keys_of_topic: dict[str, list[str]] = defaultdict(list)
     report = ReadReport(path)
     try:
-        for info, batch in iter_prediction_batches(contents, cfg, report):
+        for info, batch in prefetched(iter_prediction_batches(contents, cfg, report)):
             # One key per channel and configuration (T, step_s, first_step): see replay.io.log.
             key = batch.predictor.key
             aligned, nonfinite = align_batch(batch, contents, cfg, scenario_map)

@@ -8,6 +8,7 @@ back batch by batch, and several logs' tables can be calibrated together. Memory
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +42,16 @@ def _fixed_list(values: np.ndarray, n: int) -> pa.FixedSizeListArray:
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=item), type=pa.list_(pa.field("item", item, nullable=False), n))
 
 
+_POOL: list[ThreadPoolExecutor] = []
+
+
+def _write_pool() -> ThreadPoolExecutor:
+    """The one background thread that writes every table, in submission order."""
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet"))
+    return _POOL[0]
+
+
 @dataclass(frozen=True)
 class StoreMeta:
     """Shape facts shared by every row of one predictor's table."""
@@ -60,6 +71,7 @@ class AlignedWriter:
         self.meta = meta
         self.rows = 0
         self._writer: pq.ParquetWriter | None = None
+        self._pending: Future | None = None
 
     def write(self, aligned: Aligned, keep: np.ndarray | None = None) -> None:
         """Append the rows of ``aligned`` selected by the boolean mask ``keep`` (all if None)."""
@@ -129,14 +141,26 @@ class AlignedWriter:
                 self.path, table.schema.with_metadata(meta), compression="none",
                 use_dictionary=["agent_id"], write_statistics=False,
             )
-        self._writer.write_table(table.replace_schema_metadata(self._writer.schema.metadata))
+        # Encoding and writing run on a background thread (pyarrow releases the GIL) while the pass aligns
+        # the next batch; one table per writer is in flight, so memory stays bounded by a batch.
+        self._wait()
+        self._pending = _write_pool().submit(self._writer.write_table, table.replace_schema_metadata(self._writer.schema.metadata))
         self.rows += sel.size
+
+    def _wait(self) -> None:
+        """Finish the write in flight (its error, if any, is raised here)."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
 
     def close(self) -> None:
         """Finish the file."""
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+        try:
+            self._wait()
+        finally:
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
 
 
 def read_meta(path: Path) -> StoreMeta:
