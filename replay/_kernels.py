@@ -7,16 +7,16 @@ to force the numpy path (the tests toggle :func:`set_enabled`).
 
 What the kernel does differently: the numpy fast path proves, with precomputed per-segment certificates, that
 no other segment of a point's window is nearer than the one its walk found, because a dense search over the
-window would cost (points x segments) memory traffic. A compiled loop can search the window itself: a dense
-block of segments around the hint, then outwards, pruning with the triangle inequality along the polyline (a
-segment within arc length D - best of a vertex at distance D from the point cannot be nearer than the best so
-far). The pruning keeps a margin far above float64 rounding, so a skipped segment is provably farther and the
-result is exactly the dense float64 search's (lowest index on exact ties). No certificates are needed.
+window would cost (points x segments) memory traffic. A compiled loop can search the window itself: the hint's
+segment and its neighbours, then outwards in runs of segments, skipping a run whose bounding circle is farther
+than the best so far (circles computed once per segment table). The skip keeps a margin far above float64
+rounding, so a skipped segment is provably farther and the result is exactly the dense float64 search's (lowest
+index on exact ties). No certificates are needed.
 
-Measured on the 20 MB benchmark log (2.9M points): about 160 ns per point (window search ~50 ns), against
-~400 ns per point for the numpy fast path with its certificates. Costs: importing numba takes ~0.25 s and
-~100 MB of resident memory (LLVM), and loading the cached kernels ~0.45 s, once per process; so numba is
-imported only when a kernel first runs. The kernels compile on first use and are cached on disk (numba's
+Measured on the 20 MB benchmark log (2.9M points, one thread): about 80 ns per point (170 ns with the earlier
+triangle-inequality walk), against ~400 ns per point for the numpy fast path with its certificates. Costs:
+importing numba takes ~0.25 s and ~100 MB of resident memory (LLVM), and loading the cached kernels ~0.45 s,
+once per process; so numba is imported only when a kernel first runs. The kernels compile on first use and are cached on disk (numba's
 ``cache=True``): only the first run in a fresh environment pays the compilation (a few seconds).
 """
 
@@ -41,9 +41,9 @@ _enabled = HAVE_NUMBA and os.environ.get("UQREPLAY_NUMBA", "1").strip().lower() 
 # arc lengths do not count. A skipped segment must be farther than the best by more than this.
 _PRUNE_ABS_M = 1e-6
 _PRUNE_REL = 1e-9
-# The dense block searched first around the hint's segment (segments before and after it).
-_BLOCK_BEFORE = 3
-_BLOCK_AFTER = 4
+# Segments per run bounded by one circle (see _run_circles): the search skips a run whose circle is farther than
+# the best segment so far.
+_RUN = 8
 
 
 def enabled() -> bool:
@@ -119,37 +119,137 @@ def _search(a, lo, hi, v, right):  # noqa: ANN001, ANN202
 
 
 @_jit_inline
+def _before(a, i, v, right):  # noqa: ANN001, ANN202
+    """Whether ``a[i]`` lies before the insertion point of ``v`` (np.searchsorted's side)."""
+    return a[i] < v or (right and a[i] == v)
+
+
+@_jit_inline
 def _search_from(a, lo, hi, v, right, g):  # noqa: ANN001, ANN202
-    """:func:`_search` by a linear walk from the guess ``g`` (consecutive points of a path move little)."""
+    """:func:`_search` by galloping from the guess ``g``: steps 1, 2, 4, ... towards the answer, then a binary
+    search within the last step (consecutive points of a path move little; a new path jumps back)."""
     g = min(max(g, lo), hi)
-    if g < hi and (a[g] < v or (right and a[g] == v)):
-        g += 1
-        while g < hi and (a[g] < v or (right and a[g] == v)):
-            g += 1
-        return g
-    while g > lo and not (a[g - 1] < v or (right and a[g - 1] == v)):
-        g -= 1
-    return g
+    if g < hi and _before(a, g, v, right):  # the answer is in (g, hi]
+        b_lo = g + 1
+        step = 1
+        while True:
+            nxt = g + step
+            if nxt >= hi or not _before(a, nxt, v, right):
+                return _search(a, b_lo, min(nxt, hi), v, right)
+            b_lo = nxt + 1
+            g = nxt
+            step *= 2
+    b_hi = g  # the answer is in [lo, g]
+    step = 1
+    while True:
+        nxt = g - step
+        if nxt < lo or _before(a, nxt, v, right):
+            return _search(a, max(nxt + 1, lo), b_hi, v, right)
+        b_hi = nxt
+        g = nxt
+        step *= 2
+
+
+@_jit_inline
+def _dist2(x, y, k, ax, ay, ux, uy, clip_lo, clip_hi):  # noqa: ANN001, ANN202
+    """Squared distance from (x, y) to segment k: ``frenet._segment_geometry``'s float64 arithmetic."""
+    wx = x - ax[k]
+    wy = y - ay[k]
+    t = wx * ux[k] + wy * uy[k]
+    tc = min(max(t, clip_lo[k]), clip_hi[k])
+    cr = ux[k] * wy - uy[k] * wx
+    e = t - tc
+    return cr * cr + e * e
+
+
+@_jit
+def _run_circles(ax, ay, ux, uy, length, out_cx, out_cy, out_r):  # noqa: ANN001
+    """Bounding circle of each run of :data:`_RUN` segments ``k .. k + _RUN - 1`` (cut at the table's end).
+
+    The circle is centred on the box of the runs' end points and reaches the farthest of them, so it holds the
+    finite part of every segment of the run (a segment is the hull of its ends; an extrapolated route end is
+    only held up to its end vertex, and the kernel evaluates those two segments on their own). The radius is
+    rounded up by far more than the rounding of the end points."""
+    n = ax.shape[0]
+    for k in range(n):
+        e = min(k + _RUN, n)
+        x_mn = np.inf
+        x_mx = -np.inf
+        y_mn = np.inf
+        y_mx = -np.inf
+        for i in range(k, e):
+            x0 = ax[i]
+            y0 = ay[i]
+            x1 = x0 + length[i] * ux[i]
+            y1 = y0 + length[i] * uy[i]
+            x_mn = min(x_mn, x0, x1)
+            x_mx = max(x_mx, x0, x1)
+            y_mn = min(y_mn, y0, y1)
+            y_mx = max(y_mx, y0, y1)
+        cx = 0.5 * (x_mn + x_mx)
+        cy = 0.5 * (y_mn + y_mx)
+        r2 = 0.0
+        for i in range(k, e):
+            x0 = ax[i] - cx
+            y0 = ay[i] - cy
+            x1 = x0 + length[i] * ux[i]
+            y1 = y0 + length[i] * uy[i]
+            r2 = max(r2, x0 * x0 + y0 * y0, x1 * x1 + y1 * y1)
+        out_cx[k] = cx
+        out_cy[k] = cy
+        out_r[k] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9 * (1.0 + abs(cx) + abs(cy))
+
+
+def run_circles(
+    ax: NDArrayFloat, ay: NDArrayFloat, ux: NDArrayFloat, uy: NDArrayFloat, length: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """Bounding circles of the runs of :data:`_RUN` consecutive segments starting at each segment (compiled).
+
+    Args:
+        ax, ay, ux, uy, length: (S,) segment starts, unit tangents and lengths.
+
+    Returns:
+        (S,) centre x, (S,) centre y and (S,) radius of the circle holding segments ``k .. k + _RUN - 1``.
+    """
+    n = ax.shape[0]
+    cx, cy, r = np.empty(n), np.empty(n), np.empty(n)
+    f64 = np.float64
+    _run_circles(
+        np.ascontiguousarray(ax, f64), np.ascontiguousarray(ay, f64), np.ascontiguousarray(ux, f64),
+        np.ascontiguousarray(uy, f64), np.ascontiguousarray(length, f64), cx, cy, r,
+    )
+    return cx, cy, r
 
 
 @_jit
 def _project_in_window(  # noqa: PLR0913
-    ax, ay, ux, uy, clip_lo, clip_hi, s_start, s_begin, s_end, g_start, g_lo, g_hi, first, stop, route_len, band,
-    route, qx, qy, w_lo, w_hi, hint, out_s, out_d,
+    ax, ay, ux, uy, clip_lo, clip_hi, s_start, run_cx, run_cy, run_r, by_value, g_lo, g_hi, first, stop, route_len,
+    band, route, qx, qy, w_lo, w_hi, hint, out_s, out_d,
 ):  # noqa: ANN001
     """For each point p, (s, d) on the nearest segment of its window, searched outwards from its hint's segment.
 
-    The window's segments are found as ``frenet._window_segments`` finds them (the same float64 operations and
-    searches, so the same candidates); distances are ``_segment_geometry``'s float64 squared distances; ties go
-    to the lower index. ``s_begin`` / ``s_end`` are each segment's s-range for pruning (-inf / +inf on the
-    extrapolated route ends, which are therefore never pruned). Points that are not finite or whose route has
-    no segment get NaN.
+    The window is ``frenet._window_segments``' (the same float64 bounds on the global s axis); distances are
+    ``_segment_geometry``'s float64 squared distances; ties go to the lower index. The search:
+
+    1. The hint's segment j (the last starting at or before the hint) and its two neighbours, densely.
+    2. The route's extrapolated first and last segments, if in the window (they are rays: no circle holds them).
+    3. Outwards from the block in runs of :data:`_RUN` segments: a run whose bounding circle (``run_*``, see
+       :func:`_run_circles`) is farther than the best so far by more than a margin far above rounding is
+       skipped whole; the others are evaluated segment by segment.
+
+    So a skipped segment is provably farther than the best, and the result is the dense float64 search's.
+    Window membership: with ``by_value`` (the table's g_lo and g_hi are non-decreasing, as they are unless a
+    segment is shorter than the rounding of the global axis), segment k is in the window iff g_hi[k] reaches the
+    window's start and g_lo[k] its end, which is what the binary searches of the window's first and last
+    segment give, without them; a point whose hint's segment is not in its window, whose hint is not finite, or
+    all points without ``by_value``, get the window's first and last segment by those searches. Points that are
+    not finite or whose route has no segment get NaN.
     """
     n = qx.shape[0]
     n_routes = first.shape[0]
     margin = band / 8
     prev_r = -1
-    prev_lo = prev_hi = prev_j = 0
+    prev_j = 0
     for p in range(n):
         x = qx[p]
         y = qy[p]
@@ -170,90 +270,88 @@ def _project_in_window(  # noqa: PLR0913
         lo_r = min(max(lo_r, -margin), length + margin)
         hi_r = max(min(max(hi_r, -margin), length + margin), lo_r)
         base = r * band
-        if r == prev_r:  # the previous point's window is a good guess: walk from it
-            lo = _search_from(g_hi, f, last + 1, base + lo_r, False, prev_lo)
-            hi = _search_from(g_lo, f, last + 1, base + hi_r, True, prev_hi + 1) - 1
-        else:
-            lo = _search(g_hi, f, last + 1, base + lo_r, False)
-            hi = _search(g_lo, f, last + 1, base + hi_r, True) - 1
-        lo = min(max(lo, f), last)
-        hi = min(max(hi, lo), last)
+        x_lo = base + lo_r  # segment k is in the window iff g_hi[k] >= x_lo and g_lo[k] <= x_hi (by value)
+        x_hi = base + hi_r
+        k_lo = f  # ... and k_lo <= k <= k_hi
+        k_hi = last
         h = hint[p]
-        if np.isfinite(h):
-            if r == prev_r:
-                j = _search_from(s_start, lo, hi + 1, h, True, prev_j + 1) - 1
+        fast = by_value and np.isfinite(h)
+        if fast:
+            g = prev_j + 1 if r == prev_r else (f + last + 1) >> 1
+            j = min(max(_search_from(s_start, f, last + 1, h, True, g) - 1, f), last)
+            fast = g_hi[j] >= x_lo and g_lo[j] <= x_hi
+        if not fast:  # the window's first and last segment by search, as frenet._window_segments finds them
+            lo = _search(g_hi, f, last + 1, x_lo, False)
+            hi = _search(g_lo, f, last + 1, x_hi, True) - 1
+            lo = min(max(lo, f), last)
+            hi = min(max(hi, lo), last)
+            if np.isfinite(h):
+                j = min(max(_search(s_start, lo, hi + 1, h, True) - 1, lo), hi)
             else:
-                j = _search(s_start, lo, hi + 1, h, True) - 1
-            j = min(max(j, lo), hi)
-        else:
-            j = lo
+                j = lo
+            k_lo = lo
+            k_hi = hi
+            x_lo = -np.inf
+            x_hi = np.inf
         prev_r = r
-        prev_lo = lo
-        prev_hi = hi
         prev_j = j
-        # 1. A dense block around the hint's segment, branch-free (the foot is nearly always in it).
-        a = max(lo, j - _BLOCK_BEFORE)
-        b = min(hi, j + _BLOCK_AFTER)
+        # 1. The hint's segment and its neighbours, branch-free (the foot is nearly always among them).
+        a = max(k_lo, j - 1)
+        b = min(k_hi, j + 1)
         best = np.inf
         best_j = a
         for k in range(a, b + 1):
-            wx = x - ax[k]
-            wy = y - ay[k]
-            t = wx * ux[k] + wy * uy[k]
-            tc = min(max(t, clip_lo[k]), clip_hi[k])
-            cr = ux[k] * wy - uy[k] * wx
-            e = t - tc
-            d2 = cr * cr + e * e
-            better = d2 < best  # ascending k: a tie keeps the lower index
+            d2 = _dist2(x, y, k, ax, ay, ux, uy, clip_lo, clip_hi)
+            better = d2 < best and g_hi[k] >= x_lo and g_lo[k] <= x_hi  # ascending k: a tie keeps the lower index
             best = d2 if better else best
             best_j = k if better else best_j
+        # 2. The extrapolated ends.
+        if k_lo == f and f < a and g_hi[f] >= x_lo:
+            d2 = _dist2(x, y, f, ax, ay, ux, uy, clip_lo, clip_hi)
+            if d2 <= best:  # f < best_j
+                best = d2
+                best_j = f
+        if k_hi == last and last > b and g_lo[last] <= x_hi:
+            d2 = _dist2(x, y, last, ax, ay, ux, uy, clip_lo, clip_hi)
+            if d2 < best:  # last > best_j
+                best = d2
+                best_j = last
+        # 3. Runs outwards, skipped whole when their circle is farther than the best by more than tol.
         best_r = np.sqrt(best)
-        # 2. Outwards from the block, pruned: each evaluated segment gives the distance D from the point to its
-        # start vertex; the segments within arc length D - best - margin of that vertex cannot be nearer.
+        tol = _PRUNE_ABS_M + _PRUNE_REL * (abs(x) + abs(y))
         k = b + 1
-        while k <= hi:
-            wx = x - ax[k]
-            wy = y - ay[k]
-            t = wx * ux[k] + wy * uy[k]
-            tc = min(max(t, clip_lo[k]), clip_hi[k])
-            cr = ux[k] * wy - uy[k] * wx
-            e = t - tc
-            d2 = cr * cr + e * e
-            if d2 < best:  # k > best_j: a tie keeps the lower index
-                best = d2
-                best_j = k
-                best_r = np.sqrt(d2)
-            dv2 = wx * wx + wy * wy
-            k += 1
-            if dv2 > best * 1.0000001 + 1e-12:  # the vertex is farther than the best: maybe skip
-                dv = np.sqrt(dv2)
-                slack = dv - best_r - (_PRUNE_ABS_M + _PRUNE_REL * (dv + abs(s_start[k - 1])))
-                # Later segments lie within arc s_end - s_start[k - 1] of this start vertex.
-                reach = s_start[k - 1] + slack
-                while k <= hi and s_end[k] < reach:
-                    k += 1
+        while k <= k_hi and g_lo[k] <= x_hi:
+            reach = best_r + run_r[k] + tol
+            dx = x - run_cx[k]
+            dy = y - run_cy[k]
+            if dx * dx + dy * dy > reach * reach:
+                k += _RUN
+                continue
+            e = min(k + _RUN - 1, k_hi)
+            while k <= e and g_lo[k] <= x_hi:
+                d2 = _dist2(x, y, k, ax, ay, ux, uy, clip_lo, clip_hi)
+                if d2 < best or (d2 == best and k < best_j):
+                    best = d2
+                    best_j = k
+                    best_r = np.sqrt(d2)
+                k += 1
         k = a - 1
-        while k >= lo:
-            wx = x - ax[k]
-            wy = y - ay[k]
-            t = wx * ux[k] + wy * uy[k]
-            tc = min(max(t, clip_lo[k]), clip_hi[k])
-            cr = ux[k] * wy - uy[k] * wx
-            e = t - tc
-            d2 = cr * cr + e * e
-            if d2 <= best:  # k < best_j: a tie goes to the lower index
-                best = d2
-                best_j = k
-                best_r = np.sqrt(d2)
-            dv2 = wx * wx + wy * wy
-            k -= 1
-            if dv2 > best * 1.0000001 + 1e-12:
-                dv = np.sqrt(dv2)
-                slack = dv - best_r - (_PRUNE_ABS_M + _PRUNE_REL * (dv + abs(s_start[k + 1])))
-                # Earlier segments lie within arc s_start[k + 1] - s_begin of this start vertex.
-                reach = s_start[k + 1] - slack
-                while k >= lo and s_begin[k] > reach:
-                    k -= 1
+        while k >= k_lo and g_hi[k] >= x_lo:
+            c = max(k - _RUN + 1, 0)  # the run c .. c + _RUN - 1 holds c .. k
+            reach = best_r + run_r[c] + tol
+            dx = x - run_cx[c]
+            dy = y - run_cy[c]
+            if dx * dx + dy * dy > reach * reach:
+                k -= _RUN
+                continue
+            e = max(k - _RUN + 1, k_lo)
+            while k >= e and g_hi[k] >= x_lo:
+                d2 = _dist2(x, y, k, ax, ay, ux, uy, clip_lo, clip_hi)
+                if d2 < best or (d2 == best and k < best_j):
+                    best = d2
+                    best_j = k
+                    best_r = np.sqrt(d2)
+                k -= 1
         # (s, d) exactly as frenet._project_brute computes them, from the chosen segment (the same operations).
         k = best_j
         wx = x - ax[k]
@@ -275,8 +373,8 @@ def project_in_window(
     clip_lo: NDArrayFloat,
     clip_hi: NDArrayFloat,
     s_start: NDArrayFloat,
-    s_begin: NDArrayFloat,
-    s_end: NDArrayFloat,
+    s_begin: NDArrayFloat | None,
+    s_end: NDArrayFloat | None,
     g_start: NDArrayFloat,
     g_lo: NDArrayFloat,
     g_hi: NDArrayFloat,
@@ -290,6 +388,7 @@ def project_in_window(
     w_lo: NDArrayFloat,
     w_hi: NDArrayFloat,
     hint: NDArrayFloat,
+    runs: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, bool] | None = None,
 ) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Frenet (s, d) of each point on the nearest segment of its window, searched from the hint (compiled).
 
@@ -297,7 +396,7 @@ def project_in_window(
         ax, ay, ux, uy, clip_lo, clip_hi: (S,) segment starts, unit tangents and along-segment clip bounds
             (-inf / +inf on the extrapolated ends of a route).
         s_start: (S,) route s at each segment's start vertex (continuous along each route).
-        s_begin, s_end: (S,) each segment's route s-range, -inf / +inf on a route's extrapolated ends (pruning).
+        s_begin, s_end: unused (the search prunes by :func:`run_circles`); kept for callers of the old signature.
         g_start, g_lo, g_hi: (S,) the global s axis of ``frenet._Segments`` (window candidates).
         first, stop: (R,) each route's segments are ``first[r]:stop[r]``.
         route_len: (R,) route lengths.
@@ -306,6 +405,7 @@ def project_in_window(
         qx, qy: (P,) points (non-finite: NaN out).
         w_lo, w_hi: (P,) window in route s (NaN: unbounded).
         hint: (P,) where to start the search (NaN: at the window's first segment); it does not change the result.
+        runs: :func:`segment_runs` of the table (computed here if None; callers cache it per table).
 
     Returns:
         (P,) s and (P,) d: the route s of the foot and the signed distance (left positive; at a vertex foot the
@@ -315,14 +415,46 @@ def project_in_window(
     out_s = np.empty(n, dtype=np.float64)
     out_d = np.empty(n, dtype=np.float64)
     f64 = np.float64
+    if runs is None:
+        # The segment lengths are the finite upper clip bounds; a route's last segment is a ray, evaluated on its
+        # own, so its length in a circle does not matter.
+        clip = np.asarray(clip_hi, f64)
+        runs = segment_runs(ax, ay, ux, uy, np.where(np.isfinite(clip), clip, 0.0), g_lo, g_hi)
+    run_cx, run_cy, run_r, by_value = runs
     _project_in_window(
-        ax, ay, ux, uy, clip_lo, clip_hi, s_start, s_begin, s_end, g_start, g_lo, g_hi,
+        ax, ay, ux, uy, clip_lo, clip_hi, s_start, run_cx, run_cy, run_r, bool(by_value), g_lo, g_hi,
         np.ascontiguousarray(first, np.int64), np.ascontiguousarray(stop, np.int64), np.ascontiguousarray(route_len, f64),
         float(band), np.ascontiguousarray(route, np.int64),
         np.ascontiguousarray(qx, f64), np.ascontiguousarray(qy, f64), np.ascontiguousarray(w_lo, f64),
         np.ascontiguousarray(w_hi, f64), np.ascontiguousarray(hint, f64), out_s, out_d,
     )
     return out_s, out_d
+
+
+def segment_runs(
+    ax: NDArrayFloat,
+    ay: NDArrayFloat,
+    ux: NDArrayFloat,
+    uy: NDArrayFloat,
+    length: NDArrayFloat,
+    g_lo: NDArrayFloat,
+    g_hi: NDArrayFloat,
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, bool]:
+    """What :func:`project_in_window` needs of a segment table beyond the table itself (compute once per table).
+
+    Args:
+        ax, ay, ux, uy, length: (S,) segment starts, unit tangents and lengths.
+        g_lo, g_hi: (S,) the global s-ranges of the segments.
+
+    Returns:
+        :func:`run_circles`' (S,) centres x, y and radii, and whether g_lo and g_hi are both non-decreasing (then
+        window membership is decided by value, see :func:`_project_in_window`).
+    """
+    cx, cy, r = run_circles(ax, ay, ux, uy, length)
+    g_lo = np.asarray(g_lo, np.float64)
+    g_hi = np.asarray(g_hi, np.float64)
+    by_value = bool(np.all(g_lo[1:] >= g_lo[:-1]) and np.all(g_hi[1:] >= g_hi[:-1]))
+    return cx, cy, r, by_value
 
 
 @_jit_inline
@@ -383,6 +515,113 @@ def nearest_on_polyline(
         out_j, out_d2, out_tc,
     )
     return out_j, out_d2, out_tc
+
+
+@_jit
+def _distance_to_lanes(ax, ay, ux, uy, length, run_cx, run_cy, run_r, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
+    """Distance from each point to its lane's centerline (``_MapGeometry.nearest_on_lane``'s compiled dense
+    search: clipped at the lane's start, and at its end unless ``extend_end``; NaN for a non-finite point).
+
+    The minimum squared distance is the dense search's, found from the previous point's nearest segment (a
+    path's points move along the lane) and outwards in runs of :data:`_RUN` segments, a run being skipped when
+    its bounding circle (:func:`_run_circles` of the map's segments) is farther than the best so far by more
+    than a margin far above rounding. An extended last segment is a ray: evaluated on its own."""
+    prev_i = -1
+    prev_k = 0
+    for p in range(qx.shape[0]):
+        x = qx[p]
+        y = qy[p]
+        i = lane[p]
+        s0 = seg_off[i]
+        s1 = seg_off[i + 1]
+        if not (np.isfinite(x) and np.isfinite(y)) or s1 == s0:
+            out[p] = np.nan
+            continue
+        last = s1 - 1
+        j = min(max(prev_k, s0), last) if i == prev_i else s0
+        best = np.inf
+        best_k = j
+        for k in (j, last):
+            wx = x - ax[k]
+            wy = y - ay[k]
+            t = wx * ux[k] + wy * uy[k]
+            tc = min(max(t, 0.0), np.inf if (extend_end and k == last) else length[k])
+            a = wx - tc * ux[k]
+            b = wy - tc * uy[k]
+            d2 = a * a + b * b
+            if d2 < best:
+                best = d2
+                best_k = k
+        best_r = np.sqrt(best)
+        tol = _PRUNE_ABS_M + _PRUNE_REL * (abs(x) + abs(y))
+        for direction in (1, -1):
+            k = j + direction
+            while s0 <= k <= last:
+                c = k if direction > 0 else max(k - _RUN + 1, 0)
+                reach = best_r + run_r[c] + tol
+                dx = x - run_cx[c]
+                dy = y - run_cy[c]
+                if dx * dx + dy * dy > reach * reach:
+                    k += direction * _RUN
+                    continue
+                for _ in range(_RUN):
+                    if k < s0 or k > last:
+                        break
+                    wx = x - ax[k]
+                    wy = y - ay[k]
+                    t = wx * ux[k] + wy * uy[k]
+                    tc = min(max(t, 0.0), np.inf if (extend_end and k == last) else length[k])
+                    a = wx - tc * ux[k]
+                    b = wy - tc * uy[k]
+                    d2 = a * a + b * b
+                    if d2 < best:
+                        best = d2
+                        best_k = k
+                        best_r = np.sqrt(d2)
+                    k += direction
+        prev_i = i
+        prev_k = best_k
+        out[p] = np.sqrt(best)
+
+
+def distance_to_lanes(
+    seg_a: NDArrayFloat,
+    seg_u: NDArrayFloat,
+    seg_len: NDArrayFloat,
+    seg_off: NDArrayInt,
+    lane: NDArrayInt,
+    pts: NDArrayFloat,
+    extend_end: bool,
+    runs: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat] | None = None,
+) -> NDArrayFloat:
+    """Distance from each of P points to the centerline of its own lane, in one compiled pass.
+
+    The arithmetic of :func:`nearest_on_polyline` (float64) on the lane's segments, as
+    ``_MapGeometry.nearest_on_lane`` calls it, pruned exactly: the same distances as the dense search, bitwise.
+
+    Args:
+        seg_a, seg_u, seg_len: (S, 2), (S, 2), (S,) segment starts, unit tangents and lengths of the map.
+        seg_off: (L+1,) lane i's segments are ``seg_off[i]:seg_off[i+1]``.
+        lane: (P,) lane index of each point.
+        pts: (P, 2) points.
+        extend_end: extend each lane's last segment along its tangent.
+        runs: :func:`run_circles` of the map's segments (computed here if None; callers cache it per map).
+
+    Returns:
+        (P,) distance; NaN for a non-finite point or a lane without segments.
+    """
+    f64 = np.float64
+    out = np.empty(pts.shape[0])
+    ax, ay = np.ascontiguousarray(seg_a[:, 0], f64), np.ascontiguousarray(seg_a[:, 1], f64)
+    ux, uy = np.ascontiguousarray(seg_u[:, 0], f64), np.ascontiguousarray(seg_u[:, 1], f64)
+    length = np.ascontiguousarray(seg_len, f64)
+    cx, cy, r = run_circles(ax, ay, ux, uy, length) if runs is None else runs
+    _distance_to_lanes(
+        ax, ay, ux, uy, length, cx, cy, r,
+        np.ascontiguousarray(seg_off, np.int64), np.ascontiguousarray(lane, np.int64),
+        np.ascontiguousarray(pts[:, 0], f64), np.ascontiguousarray(pts[:, 1], f64), bool(extend_end), out,
+    )
+    return out
 
 
 @_jit

@@ -52,9 +52,9 @@ Conventions, and why:
   And for points millions of metres off their route, where the float32 screen cannot separate candidates.
 * **The compiled path** (optional: :mod:`replay._kernels`, numba). When numba is installed, every projection
   goes through one compiled loop instead (:func:`_project_compiled`): the brute force's windows, the float64
-  nearest segment (searched from the hint and pruned by the triangle inequality along the route, with a margin
-  far above rounding), and the same (s, d) arithmetic, so its results are the brute force's. It needs no
-  certificates. ``tests/test_kernels.py`` holds the two paths to each other.
+  nearest segment (searched from the hint outwards, skipping runs of 8 segments whose bounding circle is
+  farther than the best so far by a margin far above rounding), and the same (s, d) arithmetic, so its results
+  are the brute force's. It needs no certificates. ``tests/test_kernels.py`` holds the two paths to each other.
 * **Window arithmetic.** Arc lengths are summed from sqrt(dx^2 + dy^2) (np.hypot before: 4x slower, the same
   to an ulp) and the fast path meets windows in route s exactly (the brute force on the global axis, rounded by
   ~1e-10 m), so a result can differ from the previous implementation's only where a segment's end lies within
@@ -461,28 +461,24 @@ def _project_compiled(
     """:func:`_project_brute` by the compiled kernel (:func:`replay._kernels.project_in_window`): the same
     windows, the same float64 nearest segment (lowest index on exact ties) and the same (s, d) arithmetic.
 
-    The search starts at the hint's segment (the window's first without a hint) and prunes with the triangle
-    inequality along the route, so it evaluates a handful of segments per point and needs no certificates.
+    The search starts at the hint's segment (the window's first without a hint) and skips runs of segments whose
+    bounding circle is farther than the best so far, so it evaluates a handful of segments per point and needs
+    no certificates. The circles are computed once per segment table (cached with it).
     """
     p = pts.shape[0]
     if p == 0:
         return np.zeros((0, 2))
-    prune = seg.cache.get("prune")
-    if prune is None:
-        nonempty = seg.stop > seg.first
-        s_begin = seg.s_start.copy()
-        s_end = seg.s_start + seg.length
-        s_begin[seg.first[nonempty]] = -np.inf
-        s_end[seg.stop[nonempty] - 1] = np.inf
-        prune = seg.cache["prune"] = (s_begin, s_end)
+    runs = seg.cache.get("runs")
+    if runs is None:
+        runs = seg.cache["runs"] = _kernels.segment_runs(seg.ax, seg.ay, seg.ux, seg.uy, seg.length, seg.g_lo, seg.g_hi)
     hint = np.full(p, np.nan) if hint is None else hint
     qx, qy = pts[:, 0], pts[:, 1]
 
     def run(a: int, b: int) -> tuple[NDArrayFloat, NDArrayFloat]:
         return _kernels.project_in_window(
-            seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, prune[0], prune[1],
+            seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, None, None,
             seg.g_start, seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band,
-            route[a:b], qx[a:b], qy[a:b], lo[a:b], hi[a:b], hint[a:b],
+            route[a:b], qx[a:b], qy[a:b], lo[a:b], hi[a:b], hint[a:b], runs,
         )
 
     out = np.empty((p, 2))
@@ -2102,6 +2098,11 @@ class _MapGeometry:
     route_cert: dict[tuple[int, ...], tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, float]] = dataclasses.field(
         default_factory=dict, compare=False, repr=False
     )
+    # Lane sequences' uncut polylines: lane tuple -> see _build_route. Bounded like route_cert.
+    route_xy: dict[tuple[int, ...], tuple[NDArrayFloat, ...]] = dataclasses.field(
+        default_factory=dict, compare=False, repr=False
+    )
+    kernel_cache: dict[str, Any] = dataclasses.field(default_factory=dict, compare=False, repr=False)  # see runs()
 
     @classmethod
     def of(cls, lane_map: LaneMap) -> _MapGeometry:
@@ -2164,6 +2165,15 @@ class _MapGeometry:
             start_heading=start_heading,
             end_heading=end_heading,
         )
+
+    def runs(self) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """:func:`replay._kernels.run_circles` of the map's segments (compiled path; computed once per map)."""
+        runs = self.kernel_cache.get("runs")
+        if runs is None:
+            runs = self.kernel_cache["runs"] = _kernels.run_circles(
+                self.seg_a[:, 0], self.seg_a[:, 1], self.seg_u[:, 0], self.seg_u[:, 1], self.seg_len
+            )
+        return runs
 
     def nearest_on_lane(
         self, lane: int, pts: NDArrayFloat, extend_end: bool = False
@@ -2321,13 +2331,26 @@ def _wrap(angle: NDArrayFloat) -> NDArrayFloat:
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
-def _guide_score(geo: _MapGeometry, lane: int, guide: NDArrayFloat) -> NDArrayFloat:
+def _guide_score(geo: _MapGeometry, lane: int | NDArrayInt, guide: NDArrayFloat) -> NDArrayFloat:
     """(G,) mean distance of each instance's guide points (G, T, 2) to ``lane`` extended along its end tangent.
 
-    NaN where the guide has no finite point.
+    ``lane`` is one lane for all, or (G,) one per instance (the compiled kernels then measure every instance in
+    one pass; without them, lane by lane). NaN where the guide has no finite point.
     """
     g, t = guide.shape[:2]
-    dist, _, _ = geo.nearest_on_lane(lane, guide.reshape(-1, 2), extend_end=True)
+    if np.ndim(lane) == 0:
+        dist, _, _ = geo.nearest_on_lane(int(lane), guide.reshape(-1, 2), extend_end=True)
+    elif _kernels.enabled():
+        dist = _kernels.distance_to_lanes(
+            geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, np.repeat(lane, t), guide.reshape(-1, 2), True, geo.runs()
+        )
+    else:
+        dist = np.empty(g * t)
+        for i in np.unique(lane):  # a loop over lanes
+            rows = np.flatnonzero(lane == i)
+            dist.reshape(g, t)[rows] = geo.nearest_on_lane(int(i), guide[rows].reshape(-1, 2), extend_end=True)[
+                0
+            ].reshape(-1, t)
     dist = dist.reshape(g, t)
     ok = np.isfinite(dist)
     count = ok.sum(axis=1)
@@ -2425,9 +2448,14 @@ def _match_start_lanes(
     # Ties: score by the guide, only for instances with several eligible lanes (a loop over those lanes).
     score = np.zeros(pt.size)
     multi = np.bincount(pt, minlength=b)[pt] > 1
-    for i in np.unique(ln[multi]):
-        rows = np.flatnonzero(multi & (ln == i))
-        score[rows] = _guide_score(geo, int(i), guide[pt[rows]])
+    if _kernels.enabled():  # every (instance, lane) pair in one compiled pass
+        rows = np.flatnonzero(multi)
+        if rows.size:
+            score[rows] = _guide_score(geo, ln[rows], guide[pt[rows]])
+    else:
+        for i in np.unique(ln[multi]):
+            rows = np.flatnonzero(multi & (ln == i))
+            score[rows] = _guide_score(geo, int(i), guide[pt[rows]])
     pick = np.lexsort((dist, np.where(np.isnan(score), np.inf, score), pt))
     first = np.ones(pick.size, dtype=bool)
     first[1:] = pt[pick][1:] != pt[pick][:-1]
@@ -2463,8 +2491,14 @@ def _choose_successor(
     use = (ahead_m >= 0.0) & np.isfinite(guide).all(axis=-1) & nonempty
     sel = np.flatnonzero(use.reshape(-1))
     dist = np.zeros((n, g * t))
-    for k, c in enumerate(successors):
-        dist[k, sel] = geo.nearest_on_lane(int(c), flat[sel], extend_end=True)[0]
+    if _kernels.enabled():  # all branches in one compiled pass
+        dist[:, sel] = _kernels.distance_to_lanes(
+            geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, np.repeat(successors, sel.size), np.tile(flat[sel], (n, 1)),
+            True, geo.runs(),
+        ).reshape(n, sel.size)
+    else:
+        for k, c in enumerate(successors):
+            dist[k, sel] = geo.nearest_on_lane(int(c), flat[sel], extend_end=True)[0]
     dist = dist.reshape(n, g, t)
     count = use.sum(axis=1)
     score = np.where(use[None], dist, 0.0).sum(axis=2) / np.maximum(count, 1)[None]  # (n, G)
@@ -2481,7 +2515,57 @@ def _choose_successor(
 def _build_route(
     lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt, cut_s: float
 ) -> Route | None:
-    """Polyline of a lane sequence starting ``cut_s`` into its first lane; None if degenerate."""
+    """Polyline of a lane sequence starting ``cut_s`` into its first lane; None if degenerate.
+
+    The sequence's uncut polyline, its step lengths and where each lane starts are cached per lane sequence
+    (``_MapGeometry.route_xy``): the vertices past the cut and their steps are slices of them, the same numbers
+    as computing them afresh, reused by every batch that follows the sequence.
+    """
+    first = int(lanes[0])
+    o0, o1 = int(lane_map.centerline_offsets[first]), int(lane_map.centerline_offsets[first + 1])
+    if o1 - o0 < 2:
+        return _build_route_uncached(lane_map, geo, lanes, cut_s)
+    key = tuple(lanes.tolist())
+    full = geo.route_xy.get(key)
+    if full is None:
+        pieces = [lane_map.centerline(int(lane)) for lane in lanes]
+        full_xy = np.concatenate(pieces)
+        full_step = np.hypot(*np.diff(full_xy, axis=0).T)
+        full_starts = np.cumsum([0] + [c.shape[0] for c in pieces[:-1]])
+        full = (full_xy, full_step, full_step > _MIN_SEGMENT_M, full_starts)
+        if len(geo.route_xy) >= _ROUTE_CACHE_MAX:
+            geo.route_xy.clear()
+        geo.route_xy[key] = full
+    full_xy, full_step, full_keep, full_starts = full
+    vs = geo.vertex_s[o0:o1]
+    k = int(np.searchsorted(vs, cut_s, side="right"))
+    k = min(max(k, 1), o1 - o0 - 1)
+    seg = full_xy[k] - full_xy[k - 1]
+    seg_len = float(np.hypot(*seg))
+    frac = 0.0 if seg_len <= _MIN_SEGMENT_M else (cut_s - vs[k - 1]) / seg_len
+    cut_pt = full_xy[k - 1] + np.clip(frac, 0.0, 1.0) * seg
+    # The polyline: the cut point, then the first lane's vertices from k and the other lanes' (steps from k on).
+    xy = np.concatenate([cut_pt[None], full_xy[k:]])
+    d0 = full_xy[k] - cut_pt
+    step0 = np.hypot(d0[0:1], d0[1:2])
+    step = np.concatenate([step0, full_step[k:]])
+    s_full = np.concatenate([[0.0], np.cumsum(step)])
+    keep = np.concatenate([[True], step0 > _MIN_SEGMENT_M, full_keep[k:]])
+    if np.count_nonzero(keep) < 2:
+        return None
+    starts = full_starts - (k - 1)
+    starts[0] = 0
+    lane_s = s_full[starts]
+    lane_s[0] = -float(cut_s)
+    return Route(
+        xy_m=xy[keep], s_m=s_full[keep], lane_index=np.asarray(lanes, np.int64).copy(), lane_s_start_m=lane_s
+    )
+
+
+def _build_route_uncached(
+    lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt, cut_s: float
+) -> Route | None:
+    """:func:`_build_route` from scratch (first lanes of fewer than two vertices)."""
     first = int(lanes[0])
     cl = lane_map.centerline(first)
     vs = geo.vertex_s[lane_map.centerline_offsets[first] : lane_map.centerline_offsets[first + 1]]

@@ -117,10 +117,12 @@ def _tracks_for(batch: PredictionBatch, contents: LogContents, max_gap_s: float)
     by the largest gap interpolation may bridge (an observation farther out cannot bracket a step)."""
     if batch.num_instances == 0:
         return contents.track_source.window(0, -1)
-    times = batch.step_times_ns()
+    # The first and last step times of PredictionBatch.step_times_ns, without the (B, T) array.
+    step_ns = int(round(batch.step_s * 1e9))
+    first, last = batch.first_step * step_ns, (batch.first_step + batch.num_steps - 1) * step_ns
     gap = int(round(max_gap_s * 1e9))
-    lo = min(int(batch.t0_ns.min()), int(times.min())) - gap
-    hi = max(int(batch.t0_ns.max()), int(times.max())) + gap
+    lo = int(batch.t0_ns.min()) + min(0, first) - gap
+    hi = int(batch.t0_ns.max()) + max(0, last) + gap
     return contents.track_source.window(lo, hi)
 
 

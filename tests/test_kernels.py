@@ -177,3 +177,85 @@ def test_demo_log_batches_compiled_equal_numpy(demo_log: Path) -> None:
         np.testing.assert_array_equal(ref.route_id, got.route_id)
         for name in ("pred_sd_m", "gt_sd_m", "err_sd_m"):
             _assert_same(getattr(ref, name), getattr(got, name), atol=0.0, name=name)
+
+
+def _bitwise(ref: np.ndarray, got: np.ndarray, name: str = "") -> None:
+    np.testing.assert_array_equal(np.isnan(ref), np.isnan(got), err_msg=f"{name}: NaN pattern")
+    assert np.array_equal(np.nan_to_num(ref), np.nan_to_num(got)), name
+    assert ref.tobytes() == got.tobytes(), name
+
+
+@needs_numba
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (512_345.0, 5_412_345.0)], ids=["local", "utm_offset"])
+def test_compiled_exact_ties_rays_and_search_by_index(offset: tuple) -> None:
+    """The run-pruned search against the brute force on a grid of points around symmetric routes (a U turn
+    whose two extrapolated ends are parallel, a square): exact ties between interior segments, between the two
+    rays and between a ray and an interior segment go to the lower index, bitwise; and the window search by
+    index (used where the table's global axis is not monotone) gives the same as the search by value."""
+    u_turn = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]]) + np.array(offset)
+    square = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0], [0.0, 0.0], [4.0, 0.0]]) + np.array(offset)
+    fine = np.concatenate([np.linspace([0.0, 0.0], [20.0, 0.0], 41), np.linspace([20.0, 0.5], [20.0, 20.0], 40),
+                           np.linspace([19.5, 20.0], [0.0, 20.0], 40)]) + np.array(offset)
+    g = np.arange(-6.0, 27.0, 0.5)
+    grid = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2) + np.array(offset)
+    routes = [u_turn, square, fine]
+    seg = frenet._Segments.from_routes(routes)
+    n = grid.shape[0]
+    rng = np.random.default_rng(5)
+    for r in range(len(routes)):
+        route = np.full(n, r, np.int64)
+        length = float(seg.route_len[r])
+        for lo, hi, hint in (
+            (np.full(n, -np.inf), np.full(n, np.inf), np.full(n, np.nan)),
+            (np.full(n, -np.inf), np.full(n, np.inf), rng.uniform(-5, length + 5, n)),
+            *((h - w, h + w, h) for w in (1.0, 7.0) for h in [rng.uniform(-5, length + 5, n)]),
+        ):
+            want = frenet._project_brute(seg, route, grid, lo, hi)
+            args = (seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, None, None, seg.g_start,
+                    seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band, route, grid[:, 0], grid[:, 1],
+                    lo, hi, hint)
+            runs = _kernels.segment_runs(seg.ax, seg.ay, seg.ux, seg.uy, seg.length, seg.g_lo, seg.g_hi)
+            assert runs[3]  # this table's global axis is monotone: membership by value
+            for by_value in (True, False):
+                s, d = _kernels.project_in_window(*args, runs=(*runs[:3], by_value))
+                _bitwise(want, np.stack([s, d], axis=1), name=f"route {r}, by_value {by_value}")
+            s, d = _kernels.project_in_window(*args)  # circles computed by the wrapper
+            _bitwise(want, np.stack([s, d], axis=1), name=f"route {r}, default runs")
+
+
+@needs_numba
+def test_search_from_gallops_to_searchsorted() -> None:
+    """The galloping search gives np.searchsorted's answer from any guess, on either side, with repeats."""
+    rng = np.random.default_rng(0)
+    a = np.sort(np.round(rng.uniform(0, 50, 300), 0))  # many repeated values
+    vs = np.concatenate([a[::7], rng.uniform(-5, 55, 50)])
+    for right in (False, True):
+        side = "right" if right else "left"
+        for lo, hi in ((0, a.size), (17, 230)):
+            for v in vs:
+                want = lo + int(np.searchsorted(a[lo:hi], v, side=side))
+                for guess in (lo - 3, lo, (lo + hi) // 2, hi - 1, hi, hi + 4, want, want + 1, want - 1):
+                    assert _kernels._search_from(a, lo, hi, v, right, guess) == want, (v, side, lo, hi, guess)
+
+
+@needs_numba
+def test_distance_to_lanes_equals_nearest_on_lane() -> None:
+    """The pruned multi-lane distance (guide scores, forks) equals the dense per-lane search, bitwise, NaN too."""
+    m = _roundabout_map()
+    geo = frenet._map_geometry(m)
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.uniform(-40, 40, (1500, 2)), np.cumsum(rng.normal(0.5, 0.4, (1500, 2)), axis=0) - 30])
+    pts[::97] = np.nan
+    lane = rng.integers(0, m.num_lanes, pts.shape[0])
+    lane[1500:] = np.repeat(rng.integers(0, m.num_lanes, 15), 100)  # paths along one lane: the warm start
+    for extend in (False, True):
+        want = np.empty(pts.shape[0])
+        prev = _kernels.set_enabled(False)
+        try:
+            for i in range(m.num_lanes):
+                rows = np.flatnonzero(lane == i)
+                want[rows] = geo.nearest_on_lane(i, pts[rows], extend_end=extend)[0]
+        finally:
+            _kernels.set_enabled(prev)
+        got = _kernels.distance_to_lanes(geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, lane, pts, extend)
+        _bitwise(want, got, name=f"extend_end {extend}")
