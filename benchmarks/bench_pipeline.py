@@ -7,6 +7,7 @@ shared and noisy. Each measurement runs in its own subprocess so that its peak R
     python benchmarks/bench_pipeline.py --sizes-mb 20    # a quick run
     python benchmarks/bench_pipeline.py --kernels numpy  # only the pure-numpy path (default: numba and numpy)
     python benchmarks/bench_pipeline.py --stages         # also the wall time per stage
+    python benchmarks/bench_pipeline.py --workers 1,2,4  # the pass on 1, 2 and 4 processes (default: 1 and auto)
 
 Logs are simulated once and cached in benchmarks/data/ (git-ignored).
 """
@@ -29,6 +30,7 @@ import functools, json, os, resource, sys, time
 from collections import defaultdict
 from pathlib import Path
 mode, path = sys.argv[1], Path(sys.argv[2])
+workers = int(sys.argv[3]) if len(sys.argv) > 3 else 1
 stages = defaultdict(float)
 
 def timed(mod, name, key):
@@ -87,24 +89,28 @@ elif mode == "pipeline":
     # The Parquet encode-and-write alone, inside the spill (the rest of it: float32 casts, padding, Arrow arrays).
     timed(S.pq.ParquetWriter, "write_table", "parquet write_table")
     with tempfile.TemporaryDirectory() as d:
-        res = P.run_alignment(path, ReadConfig(), work_dir=Path(d))
+        res = P.run_alignment(path, ReadConfig(workers=workers), work_dir=Path(d))
         extra = {k: c.total("complete") + c.total("partial") + c.total("no_future") for k, c in res.counts.items()}
+        extra["parts"] = max(len(S.store_parts(p)) for p in res.stores.values())
     extra["kernels"] = "numba" if _kernels.enabled() else "numpy"
     extra["stages"] = dict(stages)
 else:
     raise SystemExit(mode)
 dt = time.perf_counter() - t
-print(json.dumps({"seconds": dt, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **extra}))
+rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # the largest worker process
+print(json.dumps({"seconds": dt, "peak_rss_mb": rss, "worker_rss_mb": child, **extra}))
 '''
 
 
-def measure(mode: str, path: Path, numba: bool = True) -> dict:
+def measure(mode: str, path: Path, numba: bool = True, workers: int = 1) -> dict:
     """Run one measurement in a fresh interpreter and return its JSON line.
 
-    ``numba`` False sets UQREPLAY_NUMBA=0 in the child: the pure-numpy path.
+    ``numba`` False sets UQREPLAY_NUMBA=0 in the child: the pure-numpy path. ``workers``: processes of the
+    pass (0: the default, the machine's cores up to 4).
     """
     env = {**os.environ, "UQREPLAY_NUMBA": "1" if numba else "0"}
-    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path)], capture_output=True, text=True, env=env)
+    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path), str(workers)], capture_output=True, text=True, env=env)
     if out.returncode:
         raise SystemExit(f"benchmark child {mode} failed:\n{out.stderr}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -142,14 +148,20 @@ def main() -> None:
         "--kernels", choices=("both", "numba", "numpy"), default="both",
         help="which projection path to measure (numba: the compiled kernels of the 'fast' extra)",
     )
-    ap.add_argument("--stages", action="store_true", help="also print wall time per stage of each pass")
+    ap.add_argument(
+        "--workers", default="1,0",
+        help="comma-separated process counts of the pass to measure (0: the default, the machine's cores up to 4)",
+    )
+    ap.add_argument("--stages", action="store_true", help="also print wall time per stage of each one-process pass")
     args = ap.parse_args()
     from replay import _kernels
+    from replay.pipeline import default_workers
 
     paths = ["numba", "numpy"] if args.kernels == "both" else [args.kernels]
     if "numba" in paths and not _kernels.HAVE_NUMBA:
         print("numba is not installed: measuring the numpy path only (pip install numba)", file=sys.stderr)
         paths = [p for p in paths if p != "numba"] or ["numpy"]
+    worker_counts = [int(w) for w in args.workers.split(",")]
     rows = []
     for size in [float(s) for s in args.sizes_mb.split(",")]:
         path = simulated_log(size, args.seed)
@@ -157,34 +169,43 @@ def main() -> None:
             measure("warm", path)  # compile once (numba's on-disk cache); runs then pay only its loading
         bare = min((measure("bare", path) for _ in range(args.repeats)), key=lambda r: r["seconds"])
         for kind in paths:
-            pipe = min((measure("pipeline", path, kind == "numba") for _ in range(args.repeats)), key=lambda r: r["seconds"])
-            rows.append((path, kind, bare, pipe))
+            for w in worker_counts:
+                pipe = min(
+                    (measure("pipeline", path, kind == "numba", w) for _ in range(args.repeats)), key=lambda r: r["seconds"]
+                )
+                rows.append((path, kind, w or default_workers(), bare, pipe))
     print(
-        f"{'log':24s} {'MB':>5s} {'msgs':>7s} {'kernels':>7s} {'bare s':>7s} {'pass s':>7s} {'ratio':>6s} "
-        f"{'RSS bare':>9s} {'RSS pass':>9s}"
+        f"{'log':24s} {'MB':>5s} {'msgs':>7s} {'kernels':>7s} {'procs':>5s} {'bare s':>7s} {'pass s':>7s} {'ratio':>6s} "
+        f"{'RSS bare':>9s} {'RSS pass':>9s} {'RSS worker':>10s}"
     )
-    for path, kind, bare, pipe in rows:
+    for path, kind, w, bare, pipe in rows:
+        # procs: processes the pass ran on (a log under 32 MB of predictions per worker uses fewer).
+        worker = f"{pipe['worker_rss_mb']:9.0f}M" if pipe["parts"] > 1 else f"{'-':>10s}"
         print(
             f"{path.name:24s} {path.stat().st_size / 1e6:5.0f} {bare['messages']:7d} {pipe['kernels']:>7s} "
-            f"{bare['seconds']:7.2f} {pipe['seconds']:7.2f} {pipe['seconds'] / bare['seconds']:6.2f} "
-            f"{bare['peak_rss_mb']:8.0f}M {pipe['peak_rss_mb']:8.0f}M"
+            f"{pipe['parts']:5d} {bare['seconds']:7.2f} {pipe['seconds']:7.2f} {pipe['seconds'] / bare['seconds']:6.2f} "
+            f"{bare['peak_rss_mb']:8.0f}M {pipe['peak_rss_mb']:8.0f}M {worker}"
         )
     if args.stages:
-        for path, kind, _, pipe in rows:
-            st = "  ".join(f"{k} {v:.2f}" for k, v in pipe["stages"].items())
-            print(f"stages, {path.name} [{kind}] (s): {st}")
+        for path, kind, w, _, pipe in rows:
+            if pipe["parts"] == 1:
+                st = "  ".join(f"{k} {v:.2f}" for k, v in pipe["stages"].items())
+                print(f"stages, {path.name} [{kind}, 1 process] (s, overlapping: reading runs a thread ahead): {st}")
     for kind in paths:
-        sub = [r for r in rows if r[1] == kind]
-        if len(sub) > 1:
-            (p0, _, _, a), (p1, _, _, b) = sub[0], sub[-1]
-            grow = (b["peak_rss_mb"] - a["peak_rss_mb"]) / ((p1.stat().st_size - p0.stat().st_size) / 1e8)
-            print(
-                f"[{kind}] peak RSS of the pass grows {b['peak_rss_mb'] / a['peak_rss_mb']:.2f}x while the log grows "
-                f"{p1.stat().st_size / p0.stat().st_size:.2f}x ({grow:.0f} MB per 100 MB of log)"
-            )
+        for w in sorted({r[2] for r in rows}):
+            sub = [r for r in rows if r[1] == kind and r[2] == w]
+            if len(sub) > 1:
+                (p0, _, _, _, a), (p1, _, _, _, b) = sub[0], sub[-1]
+                peak_a = max(a["peak_rss_mb"], a["worker_rss_mb"])
+                peak_b = max(b["peak_rss_mb"], b["worker_rss_mb"])
+                grow = (peak_b - peak_a) / ((p1.stat().st_size - p0.stat().st_size) / 1e8)
+                print(
+                    f"[{kind}, {w} procs] peak RSS per process grows {peak_b / peak_a:.2f}x while the log grows "
+                    f"{p1.stat().st_size / p0.stat().st_size:.2f}x ({grow:+.0f} MB per 100 MB of log)"
+                )
     print(
-        "ratio = (read + decode + align + Frenet + spill) / bare mcap read (NonSeekingReader, validate_crcs=True), "
-        "same file, same run; the numba pass includes loading its cached kernels (~0.6 s)"
+        "ratio = (read + decode + align + Frenet + classify + spill) / bare mcap read (NonSeekingReader, "
+        "validate_crcs=True), same file, same run; the numba pass includes loading its cached kernels (~0.6 s)"
     )
 
 

@@ -50,16 +50,19 @@ def _read_options(f):
                      help="Prediction messages per streamed batch (bounds memory)."),
         click.option("--map", "map_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                      help="lanelet2 .osm map, used when the log has no map or its map fails to load."),
+        click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True,
+                     help="Processes of the streaming pass; 0: the machine's cores, at most 4. A log under 32 MB "
+                          "of predictions per worker uses fewer. Results do not depend on it."),
     ]
     for o in reversed(opts):
         f = o(f)
     return f
 
 
-READ_KEYS = ("topics", "time_source", "max_gap_s", "reference", "scenario_map", "batch_messages", "map_file")
+READ_KEYS = ("topics", "time_source", "max_gap_s", "reference", "scenario_map", "batch_messages", "map_file", "workers")
 
 
-def _read_config(topics, time_source, max_gap_s, reference, scenario_map, batch_messages, map_file=None) -> ReadConfig:
+def _read_config(topics, time_source, max_gap_s, reference, scenario_map, batch_messages, map_file=None, workers=0) -> ReadConfig:
     try:
         topic_map = TopicMap.parse(list(topics))
     except ValueError as exc:
@@ -72,6 +75,7 @@ def _read_config(topics, time_source, max_gap_s, reference, scenario_map, batch_
         reference=Reference(reference),
         scenario_map=scenario_map,
         map_file=map_file,
+        workers=workers,
     )
 
 

@@ -86,6 +86,7 @@ class ReadConfig:
     reference: Reference = Reference.MAP
     scenario_map: Path | None = None  # JSON or TOML overriding the tag-name → class table
     map_file: Path | None = None  # lanelet2 .osm map (used when the log has none or it fails to load)
+    workers: int = 0  # processes of the streaming pass (0: the machine's cores, at most 4; 1: this process only)
 
 
 def to_jsonable(obj: Any) -> Any:

@@ -1405,6 +1405,16 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
+def _forget_pool() -> None:
+    """In a forked worker process: the parent's threads are not there; start a new pool (and lock) on use."""
+    global _POOL, _POOL_LOCK
+    _POOL = None
+    _POOL_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pool)
+
+
 def _walk(
     w: _Walker, route: NDArrayInt, q: NDArrayFloat, lo: NDArrayFloat, hi: NDArrayFloat, hint: NDArrayFloat,
     skip: NDArrayBool | None = None,

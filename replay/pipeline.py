@@ -7,6 +7,9 @@ instances to one Parquet table per predictor. Memory is bounded by a batch, not 
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import shutil
 import tempfile
 from collections import defaultdict
 from collections.abc import Callable, Mapping
@@ -21,12 +24,13 @@ from replay.config import ReadConfig
 from replay.conformal import CalibrationFile
 from replay.evaluation import CalibrationConfig, Evaluation, Instances, evaluate
 from replay.io.aligned_store import AlignedWriter, StoreMeta, iter_rows, read_columns
-from replay.io.log import LogContents, iter_prediction_batches, read_log, require_nonempty
+from replay.io.log import LogContents, iter_prediction_batches, plan_time_shards, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
 from replay.io.prefetch import prefetched
 from replay.model import (
     SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, PredictorId, ScenarioClass, ScenarioTags, Tracks,
 )
+from replay.parallel import can_fork, run_jobs
 from replay.reliability import DEFAULT_FAMILIES, Family, RiskConfig
 from replay.scenarios import ScenarioMap, classes_from_map, classes_from_tags
 
@@ -151,32 +155,32 @@ def _classes_from_map(batch: PredictionBatch, lane_map: LaneMap | None, fr: fren
     return classes_from_map(lane_map, fr.routes.start_lane, passes_int, passes_rb, best_sd[:, -1, 1])
 
 
-def run_alignment(
-    path: Path,
+@dataclass
+class _RangeResult:
+    """What the pass over one log-time range produced (in whichever process ran it)."""
+
+    counts: dict[str, Counts]
+    stores: dict[str, Path]  # tables that were written (a key whose instances were all dropped has none)
+    metas: dict[str, StoreMeta]
+    keys_of_topic: dict[str, list[str]]
+    warnings: list[str]
+
+
+def _align_range(
+    contents: LogContents,
     cfg: ReadConfig,
-    work_dir: Path | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> AlignmentResult:
-    """Read ``path`` and stream its predictions through alignment, Frenet projection and classification.
-
-    Args:
-        path: the MCAP log.
-        cfg: reading configuration.
-        work_dir: where the per-predictor Parquet tables go (a new temporary folder if None).
-        progress: called with the number of bytes-equivalent messages processed, for a progress bar.
-
-    Returns:
-        counts per predictor and scenario, and the stored tables.
-    """
-    contents = read_log(path, cfg)
-    scenario_map = ScenarioMap.load(cfg.scenario_map) if cfg.scenario_map else ScenarioMap()
-    work_dir = Path(tempfile.mkdtemp(prefix="uqreplay-")) if work_dir is None else work_dir
+    scenario_map: ScenarioMap,
+    work_dir: Path,
+    time_range: tuple[int | None, int | None] | None,
+    progress: Callable[[int], None] | None,
+) -> _RangeResult:
+    """Stream the predictions of one log-time range (None: the whole log, in file order) into tables."""
     stores: dict[str, _PredictorStore] = {}
     counts: dict[str, Counts] = defaultdict(Counts)
     keys_of_topic: dict[str, list[str]] = defaultdict(list)
-    report = ReadReport(path)
+    report = ReadReport(contents.path)
     try:
-        for info, batch in prefetched(iter_prediction_batches(contents, cfg, report)):
+        for info, batch in prefetched(iter_prediction_batches(contents, cfg, report, time_range)):
             # One key per channel and configuration (T, step_s, first_step): see replay.io.log.
             key = batch.predictor.key
             aligned, nonfinite = align_batch(batch, contents, cfg, scenario_map)
@@ -191,10 +195,66 @@ def run_alignment(
     finally:
         for st in stores.values():
             st.close()
+    return _RangeResult(
+        counts=dict(counts),
+        stores={k: st.path for k, st in stores.items() if st.path.exists()},
+        metas={k: st.meta for k, st in stores.items()},
+        keys_of_topic=dict(keys_of_topic),
+        warnings=list(report.warnings),
+    )
+
+
+def default_workers() -> int:
+    """Worker processes of the pass by default: the machine's cores, at most 4."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def run_alignment(
+    path: Path,
+    cfg: ReadConfig,
+    work_dir: Path | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> AlignmentResult:
+    """Read ``path`` and stream its predictions through alignment, Frenet projection and classification.
+
+    With ``cfg.workers`` > 1 and a log large enough (see :func:`replay.io.log.plan_time_shards`), the
+    predictions are split into log-time ranges run on forked worker processes (:mod:`replay.parallel`); each
+    writes its own part of every table, and a table is then the directory of its parts, in time order
+    (:func:`replay.io.aligned_store.store_parts`). Every instance gets the same values as in one process. If a
+    channel changes configuration (T, step), the ranges could name its keys differently, so the pass is
+    rerun in one process.
+
+    Args:
+        path: the MCAP log.
+        cfg: reading configuration.
+        work_dir: where the per-predictor Parquet tables go (a new temporary folder if None).
+        progress: called with the number of instances processed, for a progress bar.
+
+    Returns:
+        counts per predictor and scenario, and the stored tables.
+    """
+    contents = read_log(path, cfg)
+    scenario_map = ScenarioMap.load(cfg.scenario_map) if cfg.scenario_map else ScenarioMap()
+    work_dir = Path(tempfile.mkdtemp(prefix="uqreplay-")) if work_dir is None else work_dir
+    workers = cfg.workers or default_workers()
+    shards = plan_time_shards(contents, workers) if workers > 1 and can_fork() else [(None, None)]
+    merged = None
+    if len(shards) > 1:
+        def job(i: int, report: Callable[[int], None]) -> _RangeResult:
+            return _align_range(contents, cfg, scenario_map, work_dir / f"range{i:03d}", shards[i], report)
+
+        try:
+            merged = _merge_ranges(run_jobs(job, len(shards), progress), work_dir)
+        finally:  # the parts were moved out (or, when merged is None, are dropped)
+            for i in range(len(shards)):
+                shutil.rmtree(work_dir / f"range{i:03d}", ignore_errors=True)
+    if merged is None:
+        merged = _align_range(contents, cfg, scenario_map, work_dir, None, progress)
+    counts, keys_of_topic = merged.counts, merged.keys_of_topic
     kinds = ("complete", "partial", "no_future", "dropped_nonfinite")
     for info in contents.prediction_channels:
-        require_nonempty(info, sum(counts[k].total(kind) for k in keys_of_topic.get(info.topic, []) for kind in kinds))
-    warnings = list(contents.warnings) + [w for w in report.warnings if w not in contents.warnings]
+        require_nonempty(info, sum(counts[k].total(kind) for k in keys_of_topic.get(info.topic, []) for kind in kinds if k in counts))
+    warnings = list(contents.warnings) + [w for w in merged.warnings if w not in contents.warnings]
     for key, c in counts.items():
         dropped = c.total("dropped_nonfinite")
         if dropped:
@@ -202,12 +262,57 @@ def run_alignment(
     return AlignmentResult(
         contents=contents,
         counts=dict(counts),
-        stores={k: st.path for k, st in stores.items()},
-        metas={k: st.meta for k, st in stores.items()},
+        stores=merged.stores,
+        metas=merged.metas,
         scenario_source="tags" if len(contents.tags) else "map",
         warnings=warnings,
         topics={k: t for t, ks in keys_of_topic.items() for k in ks},
     )
+
+
+def _merge_ranges(parts: list[_RangeResult], work_dir: Path) -> _RangeResult | None:
+    """One result from the time ranges' results (in time order); None if a channel's keys are ambiguous.
+
+    A key's table is its one part moved to ``work_dir``, or a directory of its parts (``part-000.parquet``,
+    ...), read as one table by :mod:`replay.io.aligned_store`.
+    """
+    config_of: dict[str, tuple] = {}
+    topics: dict[str, list[str]] = {}
+    for part in parts:
+        for topic, keys in part.keys_of_topic.items():
+            if len(keys) > 1:
+                return None
+            meta = part.metas[keys[0]]
+            cfg = (keys[0], meta.num_steps, meta.step_s, meta.first_step)
+            if config_of.setdefault(topic, cfg) != cfg:
+                return None
+            topics[topic] = keys
+    counts: dict[str, Counts] = {}
+    for part in parts:
+        for key, c in part.counts.items():
+            total = counts.setdefault(key, Counts())
+            for kind in ("complete", "partial", "no_future", "dropped_nonfinite"):
+                for label, v in getattr(c, kind).items():
+                    getattr(total, kind)[label] += v
+            total.messages += c.messages
+    stores: dict[str, Path] = {}
+    metas: dict[str, StoreMeta] = {}
+    for key in dict.fromkeys(k for p in parts for k in p.metas):
+        files = [p.stores[key] for p in parts if key in p.stores]
+        k_max = max(p.metas[key].num_modes for p in parts if key in p.metas)
+        metas[key] = dataclasses.replace(next(p.metas[key] for p in parts if key in p.metas), num_modes=k_max)
+        if not files:
+            continue
+        final = work_dir / files[0].name
+        if len(files) == 1:
+            files[0].replace(final)
+        else:
+            final.mkdir()
+            for i, f in enumerate(files):
+                f.replace(final / f"part-{i:03d}.parquet")
+        stores[key] = final
+    warnings = list(dict.fromkeys(w for p in parts for w in p.warnings))
+    return _RangeResult(counts, stores, metas, topics, warnings)
 
 
 class _PredictorStore:

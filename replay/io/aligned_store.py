@@ -7,6 +7,8 @@ back batch by batch, and several logs' tables can be calibrated together. Memory
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -50,6 +52,10 @@ def _write_pool() -> ThreadPoolExecutor:
     if not _POOL:
         _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet"))
     return _POOL[0]
+
+
+# A forked worker process has none of its parent's threads: it starts its own pool.
+os.register_at_fork(after_in_child=_POOL.clear)
 
 
 @dataclass(frozen=True)
@@ -163,8 +169,24 @@ class AlignedWriter:
                 self._writer = None
 
 
-def read_meta(path: Path) -> StoreMeta:
-    """The shape facts of a stored table."""
+PART_GLOB = "part-*.parquet"
+
+
+def store_parts(path: Path) -> list[Path]:
+    """The Parquet files of a stored table: the file itself, or a directory's ``part-*.parquet`` in order.
+
+    A pass run on several processes writes one part per process and time range (see
+    :func:`replay.pipeline.run_alignment`); readers see the parts as one table, in order.
+    """
+    if path.is_dir():
+        parts = sorted(path.glob(PART_GLOB))
+        if not parts:
+            raise LogFormatError(f"{path}: an aligned table directory without {PART_GLOB} files")
+        return parts
+    return [path]
+
+
+def _read_part_meta(path: Path) -> StoreMeta:
     md = pq.read_schema(path).metadata
     return StoreMeta(
         predictor=md[b"uqreplay.predictor"].decode(),
@@ -173,6 +195,24 @@ def read_meta(path: Path) -> StoreMeta:
         step_s=float(md[b"uqreplay.step_s"]),
         first_step=int(md[b"uqreplay.first_step"]),
     )
+
+
+def read_meta(path: Path) -> StoreMeta:
+    """The shape facts of a stored table (of its parts: the largest K; T and the step are shared)."""
+    metas = [_read_part_meta(p) for p in store_parts(path)]
+    return dataclasses.replace(metas[0], num_modes=max(m.num_modes for m in metas))
+
+
+def _pad_modes(out: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
+    """Pad a part's per-mode columns to ``k`` modes as the writer pads (NaN paths, zero probability, no mode)."""
+    fills = {"mode_prob": 0.0, "mode_mask": False, "pred_xy_m": np.nan, "pred_sd_m": np.nan}
+    for name, fill in fills.items():
+        a = out.get(name)
+        if a is not None and a.shape[1] < k:
+            widths = [(0, 0)] * a.ndim
+            widths[1] = (0, k - a.shape[1])
+            out[name] = np.pad(a, widths, constant_values=fill)
+    return out
 
 
 def _to_numpy(batch: pa.RecordBatch, meta: StoreMeta) -> dict[str, np.ndarray]:
@@ -193,19 +233,22 @@ def _to_numpy(batch: pa.RecordBatch, meta: StoreMeta) -> dict[str, np.ndarray]:
 
 def iter_rows(path: Path, columns: Sequence[str] | None = None, batch_size: int = 4096) -> Iterator[dict[str, np.ndarray]]:
     """Stream a stored table back as dicts of (n, ...) numpy arrays; ``err_sd_m`` is derived on the fly."""
-    meta = read_meta(path)
-    f = pq.ParquetFile(path)
+    k = read_meta(path).num_modes
     wanted = None if columns is None else list(columns)
     stored = None
     if wanted is not None:
         stored = list(dict.fromkeys(c for w in wanted for c in _DERIVED.get(w, (w,))))
-    for batch in f.iter_batches(batch_size=batch_size, columns=stored):
-        out = _to_numpy(batch, meta)
-        if wanted is None or "err_sd_m" in wanted:
-            out["err_sd_m"] = out["pred_sd_m"] - out["gt_sd_m"][:, None]
-        if wanted is not None:
-            out = {c: out[c] for c in wanted}
-        yield out
+    for part in store_parts(path):
+        meta = _read_part_meta(part)
+        for batch in pq.ParquetFile(part).iter_batches(batch_size=batch_size, columns=stored):
+            out = _to_numpy(batch, meta)
+            if meta.num_modes < k:
+                out = _pad_modes(out, k)
+            if wanted is None or "err_sd_m" in wanted:
+                out["err_sd_m"] = out["pred_sd_m"] - out["gt_sd_m"][:, None]
+            if wanted is not None:
+                out = {c: out[c] for c in wanted}
+            yield out
 
 
 def read_columns(path: Path, columns: Sequence[str], filter_complete: bool = True) -> dict[str, np.ndarray]:

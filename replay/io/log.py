@@ -26,7 +26,7 @@ from replay.config import ReadConfig, Role, TimeSource
 from replay.errors import InputError, LogFormatError, MissingChannelError
 from replay.io import autoware, native
 from replay.io.channels import ChannelInfo, channels_with, scan_channels
-from replay.io.mcap_source import ReadReport, iter_messages
+from replay.io.mcap_source import ReadReport, iter_messages, read_summary
 from replay.model import LaneMap, PredictionBatch, PredictorId, ScenarioTags, Tracks
 
 TRACK_SCHEMAS = f"{native.SCHEMA_TRACKS} or autoware_perception_msgs/msg/TrackedObjects"
@@ -251,13 +251,55 @@ def _config_key(base: str, config: tuple) -> str:
     return f"{base}[T={t_steps},step={step_s:g}s{extra}]"
 
 
+SHARD_MIN_BYTES = 32 << 20  # compressed prediction chunks per worker process, at least
+
+
+def plan_time_shards(contents: LogContents, n: int, min_bytes: int | None = None) -> list[tuple[int | None, int | None]]:
+    """Split the prediction channels into up to ``n`` log-time ranges of about equal compressed size.
+
+    From the summary's chunk index: the chunks holding prediction messages, in order of their first log time,
+    cut where the running compressed size crosses each n-th. Every range holds at least ``min_bytes`` of
+    chunks (a small log is one range). Without a complete summary there is one range, ``(None, None)``: the
+    whole log, in file order.
+
+    Returns:
+        ``[(start, end), ...]`` in time order: ``start <= log_time < end``, None meaning open; together they
+        cover every log time exactly once.
+    """
+    summary, _ = read_summary(contents.path)
+    if summary is None or n <= 1:
+        return [(None, None)]
+    topics = {c.topic for c in contents.prediction_channels}
+    ids = {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+    chunks = sorted(
+        (ci for ci in summary.chunk_indexes if ids.intersection(ci.message_index_offsets)),
+        key=lambda ci: (ci.message_start_time, ci.chunk_start_offset),
+    )
+    total = sum(ci.compressed_size for ci in chunks)
+    n = max(1, min(n, total // max(SHARD_MIN_BYTES if min_bytes is None else min_bytes, 1)))
+    if n <= 1:
+        return [(None, None)]
+    cuts: list[int] = []
+    acc = 0
+    for ci in chunks:
+        if acc >= total * (len(cuts) + 1) / n and (not cuts or ci.message_start_time > cuts[-1]):
+            cuts.append(ci.message_start_time)
+        acc += ci.compressed_size
+    bounds: list[int | None] = [None, *cuts, None]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
 def iter_prediction_batches(
-    contents: LogContents, cfg: ReadConfig, report: ReadReport | None = None
+    contents: LogContents,
+    cfg: ReadConfig,
+    report: ReadReport | None = None,
+    time_range: tuple[int | None, int | None] | None = None,
 ) -> Iterator[tuple[ChannelInfo, PredictionBatch]]:
     """Stream every prediction channel in one pass, yielding per-predictor batches.
 
     A batch holds at most ``cfg.batch_messages`` messages of one channel and one configuration (T, step_s,
-    first_step); ``batch.predictor.key`` is the predictor key (see the module docstring).
+    first_step); ``batch.predictor.key`` is the predictor key (see the module docstring). With ``time_range``
+    (see :func:`plan_time_shards`) only the messages of that log-time range are read, in log-time order.
     """
     pred = {c.topic: c for c in contents.prediction_channels}
     report = report or ReadReport(contents.path)
@@ -288,7 +330,9 @@ def iter_prediction_batches(
                 )
         return keys[bk]
 
-    for schema, ch, msg in iter_messages(contents.path, list(pred), report, log_time_order=False):
+    whole = time_range is None or time_range == (None, None)
+    messages = iter_messages(contents.path, list(pred), report, log_time_order=False, time_range=None if whole else time_range)
+    for schema, ch, msg in messages:
         info = pred[ch.topic]
         if info.convention == autoware.CONVENTION:
             dec = decoders.get(schema, ch)

@@ -97,6 +97,7 @@ def iter_messages(
     report: ReadReport,
     *,
     log_time_order: bool = True,
+    time_range: tuple[int | None, int | None] | None = None,
 ) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """Yield (schema, channel, message) for ``topics`` (None = all), salvaging damaged files.
 
@@ -106,15 +107,26 @@ def iter_messages(
         report: filled in with the reader used, truncation and the number of messages read.
         log_time_order: order by log time. With the non-seeking fallback, file order is used instead
             (sorting would hold the whole log in memory); the pipeline does not depend on the order.
+        time_range: only messages with ``start <= log_time < end`` (None: open), read in log-time order by the
+            seeking reader through the chunk index (only the chunks that meet the range are read). Needs a
+            complete summary: raises ValueError without one.
     """
     check_mcap_file(path)
     wanted = None if topics is None else set(topics)
     summary, reason = read_summary(path)
+    if time_range is not None and summary is None:
+        raise ValueError(f"{path}: a time range needs the summary's chunk index ({reason})")
     with path.open("rb") as f:
-        if summary is not None and log_time_order:
+        if time_range is not None:
+            report.reader = "seeking (time range)"
+            start, end = time_range
+            it: Iterator = SeekingReader(f, validate_crcs=True).iter_messages(
+                topics=wanted, log_time_order=True, starting_at=start, ending_before=end
+            )
+        elif summary is not None and log_time_order:
             report.reader = "seeking"
             reader = SeekingReader(f, validate_crcs=True)
-            it: Iterator = reader.iter_messages(topics=wanted, log_time_order=True)
+            it = reader.iter_messages(topics=wanted, log_time_order=True)
         elif summary is not None:
             # File order: the non-seeking reader yields chunk by chunk. (The seeking reader in file order
             # queues every chunk before the first message, holding the whole log in memory.)

@@ -14,6 +14,7 @@ as in the whole log.
 
 from __future__ import annotations
 
+import os
 import tempfile
 from dataclasses import dataclass
 from typing import BinaryIO
@@ -73,6 +74,7 @@ class RowBlocks:
         for name, arr in block.items():
             offsets[name] = f.tell()
             f.write(np.ascontiguousarray(arr).data)
+        f.flush()  # the rows are read back with pread, past Python's buffer
         t = block[self._time] if self._time else np.zeros(1, np.int64)
         n = next(iter(block.values())).shape[0]
         self._spilled.append(
@@ -102,8 +104,9 @@ class RowBlocks:
     def _read(self, block: _Spilled, name: str) -> np.ndarray:
         shape, dt = self._spec[name]
         arr = np.empty((block.rows, *shape), dtype=block.dtypes[name])
-        self._file.seek(block.offsets[name])
-        if self._file.readinto(memoryview(arr).cast("B")) != arr.nbytes:
+        # pread, not seek + read: forked worker processes share the file's offset with their parent.
+        got = os.preadv(self._file.fileno(), [memoryview(arr).cast("B")], block.offsets[name])
+        if got != arr.nbytes:
             raise OSError(f"the temporary track store is short at byte {block.offsets[name]}")
         return arr.astype(dt, copy=False)
 

@@ -1,0 +1,121 @@
+"""The pass on several processes: the job runner, time ranges, tables as directories of parts, and results
+equal to the one-process pass."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay.config import ReadConfig
+from replay.errors import LogFormatError
+from replay.io import log as log_mod
+from replay.io.aligned_store import iter_rows, read_columns, read_meta, store_parts
+from replay.parallel import can_fork, run_jobs
+from replay.pipeline import load_instances, run_alignment
+
+needs_fork = pytest.mark.skipif(not can_fork(), reason="worker processes are forked; this platform cannot fork")
+
+
+def _square_with_progress(i: int, report) -> tuple[int, int]:
+    report(i + 1)
+    return i, os.getpid()
+
+
+def _fails_in_job_2(i: int, report) -> int:
+    if i == 2:
+        raise LogFormatError(f"topic /p at log time {i}: field 'xy_m' is malformed")
+    return i
+
+
+@needs_fork
+def test_jobs_run_in_order_on_other_processes_and_report_progress() -> None:
+    seen = []
+    out = run_jobs(_square_with_progress, 3, seen.append)
+    assert [i for i, _ in out] == [0, 1, 2]
+    assert out[0][1] == os.getpid() and out[1][1] != os.getpid() and out[2][1] != os.getpid()
+    assert sorted(seen) == [1, 2, 3]
+    assert mp.active_children() == []
+
+
+@needs_fork
+def test_a_jobs_error_is_raised_here_with_its_message_and_no_worker_is_left() -> None:
+    with pytest.raises(LogFormatError, match=r"topic /p at log time 2: field 'xy_m' is malformed"):
+        run_jobs(_fails_in_job_2, 4)
+    assert mp.active_children() == []
+
+
+def test_time_ranges_cover_the_log_once_and_small_logs_are_one_range(demo_log, monkeypatch) -> None:
+    contents = log_mod.read_log(demo_log, ReadConfig())
+    assert log_mod.plan_time_shards(contents, 4) == [(None, None)]  # 15 MB: under 32 MB per worker
+    monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
+    shards = log_mod.plan_time_shards(contents, 3)
+    assert len(shards) == 3 and shards[0][0] is None and shards[-1][1] is None
+    assert all(a[1] == b[0] for a, b in zip(shards[:-1], shards[1:]))
+    assert all(a < b for a, b in (s for s in shards[1:-1]))
+    # Every prediction message is read by exactly one range.
+    whole = sum(1 for _ in log_mod.iter_messages(demo_log, [c.topic for c in contents.prediction_channels], log_mod.ReadReport(demo_log), log_time_order=False))
+    parts = [
+        sum(1 for _ in log_mod.iter_messages(demo_log, [c.topic for c in contents.prediction_channels], log_mod.ReadReport(demo_log), time_range=r))
+        for r in shards
+    ]
+    assert sum(parts) == whole and min(parts) > 0
+
+
+@needs_fork
+def test_two_processes_give_the_one_process_tables(demo_log, tmp_path, monkeypatch) -> None:
+    """Every stored column of every instance equals the one-process pass, in the same order, except
+    route_id (an index into its batch's routes, and batches are cut differently at a range boundary)."""
+    monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
+    one = run_alignment(demo_log, ReadConfig(workers=1), work_dir=tmp_path / "one")
+    two = run_alignment(demo_log, ReadConfig(workers=2), work_dir=tmp_path / "two")
+    assert sorted(one.stores) == sorted(two.stores) == ["simnet@v1", "simnet@v2"]
+    assert mp.active_children() == []
+    for key in one.stores:
+        assert one.stores[key].is_file() and two.stores[key].is_dir()
+        assert [p.name for p in store_parts(two.stores[key])] == ["part-000.parquet", "part-001.parquet"]
+        assert read_meta(two.stores[key]) == read_meta(one.stores[key]) == two.metas[key]
+        assert one.counts[key] == two.counts[key]
+        a = read_columns(one.stores[key], ["t0_ns", "agent_id", "err_sd_m", "pred_sd_m", "gt_xy_m", "mode_prob", "scenario", "route_id"], filter_complete=False)
+        b = read_columns(two.stores[key], list(a), filter_complete=False)
+        assert a["t0_ns"].size > 2000
+        for col in a:
+            if col == "route_id":
+                continue
+            np.testing.assert_array_equal(a[col], b[col], err_msg=col)
+        np.testing.assert_array_equal(load_instances(one.stores[key]).err_sd_m, load_instances(two.stores[key]).err_sd_m)
+    assert one.warnings == two.warnings and one.topics == two.topics
+
+
+def test_a_directory_of_parts_with_different_k_reads_as_one_table_padded(tmp_path) -> None:
+    from replay.io.aligned_store import AlignedWriter, StoreMeta
+    from replay.model import Aligned, PredictionBatch, PredictorId
+
+    def aligned(k: int, t0: int) -> Aligned:
+        b, t = 2, 3
+        rng = np.random.default_rng(k)
+        batch = PredictionBatch(
+            PredictorId("p", "1"), 0.1, 1, np.full(b, t0), np.full(b, t0), np.array(["a", "b"]),
+            rng.normal(size=(b, k, t, 2)), np.full((b, k), 1.0 / k), np.ones((b, k), bool),
+        )
+        sd = rng.normal(size=(b, k, t, 2))
+        return Aligned(batch, np.arange(b), rng.normal(size=(b, t, 2)), np.ones((b, t), bool), np.zeros(b, np.int64),
+                       np.zeros(b, np.int64), sd, np.zeros((b, t, 2)), sd, np.zeros(b, np.int64))
+
+    store = tmp_path / "p@1.parquet"
+    store.mkdir()
+    for i, k in enumerate((3, 2)):
+        w = AlignedWriter(store / f"part-{i:03d}.parquet", StoreMeta("p@1", k, 3, 0.1, 1))
+        w.write(aligned(k, 100 * i))
+        w.close()
+    assert read_meta(store).num_modes == 3
+    rows = list(iter_rows(store))
+    assert [r["pred_sd_m"].shape for r in rows] == [(2, 3, 3, 2), (2, 3, 3, 2)]
+    second = rows[1]
+    assert np.isnan(second["pred_sd_m"][:, 2]).all() and np.isnan(second["err_sd_m"][:, 2]).all()
+    assert second["mode_mask"].tolist() == [[True, True, False]] * 2
+    assert second["mode_prob"][:, 2].tolist() == [0.0, 0.0]
+    np.testing.assert_array_equal(second["t0_ns"], [100, 100])
