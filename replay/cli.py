@@ -46,7 +46,7 @@ def _read_options(f):
                           "(analysis only: not a valid prediction set)."),
         click.option("--scenario-map", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                      help="JSON or TOML table of tag-name patterns to classes, applied before the defaults."),
-        click.option("--batch-messages", type=click.IntRange(min=1), default=64, show_default=True,
+        click.option("--batch-messages", type=click.IntRange(min=1), default=128, show_default=True,
                      help="Prediction messages per streamed batch (bounds memory)."),
         click.option("--map", "map_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
                      help="lanelet2 .osm map, used when the log has no map or its map fails to load."),

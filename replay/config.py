@@ -81,7 +81,7 @@ class ReadConfig:
 
     topics: TopicMap = field(default_factory=TopicMap)
     time_source: TimeSource = TimeSource.STAMP
-    batch_messages: int = 64  # prediction messages per streamed batch: bounds memory
+    batch_messages: int = 128  # prediction messages per streamed batch: bounds memory (128: ~10 % faster than 64 for ~30 MB)
     max_gap_s: float = 0.3  # largest gap between two observations that interpolation may bridge
     reference: Reference = Reference.MAP
     scenario_map: Path | None = None  # JSON or TOML overriding the tag-name → class table

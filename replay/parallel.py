@@ -11,6 +11,7 @@ handle) and die on SIGTERM.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -20,6 +21,11 @@ R = TypeVar("R")
 # What the forked workers run: set just before the fork, read in the child (never pickled).
 _JOB: list[Callable[[int, Callable[[int], None]], Any]] = []
 _PROGRESS: list[Any] = []
+
+
+def default_workers() -> int:
+    """Worker processes by default: the machine's cores, at most 4."""
+    return max(1, min(4, os.cpu_count() or 1))
 
 
 def can_fork() -> bool:

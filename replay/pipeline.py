@@ -8,7 +8,6 @@ instances to one Parquet table per predictor. Memory is bounded by a batch, not 
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 import tempfile
 from collections import defaultdict
@@ -30,7 +29,7 @@ from replay.io.prefetch import prefetched
 from replay.model import (
     SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, PredictorId, ScenarioClass, ScenarioTags, Tracks,
 )
-from replay.parallel import can_fork, run_jobs
+from replay.parallel import can_fork, default_workers, run_jobs
 from replay.reliability import DEFAULT_FAMILIES, Family, RiskConfig
 from replay.scenarios import ScenarioMap, classes_from_map, classes_from_tags
 
@@ -204,11 +203,6 @@ def _align_range(
     )
 
 
-def default_workers() -> int:
-    """Worker processes of the pass by default: the machine's cores, at most 4."""
-    return max(1, min(4, os.cpu_count() or 1))
-
-
 def run_alignment(
     path: Path,
     cfg: ReadConfig,
@@ -220,9 +214,11 @@ def run_alignment(
     With ``cfg.workers`` > 1 and a log large enough (see :func:`replay.io.log.plan_time_shards`), the
     predictions are split into log-time ranges run on forked worker processes (:mod:`replay.parallel`); each
     writes its own part of every table, and a table is then the directory of its parts, in time order
-    (:func:`replay.io.aligned_store.store_parts`). Every instance gets the same values as in one process. If a
+    (:func:`replay.io.aligned_store.store_parts`). Instances come in the same order with the same values as
+    in one process, but for ``route_id`` (an index into its batch's routes) and float64 rounding of the Frenet
+    coordinates (about 1e-14 m, a batch's make-up), which may flip the last bit of a stored float32. If a
     channel changes configuration (T, step), the ranges could name its keys differently, so the pass is
-    rerun in one process.
+    rerun in one process. The small channels are read the same way (:func:`replay.io.log.read_log`).
 
     Args:
         path: the MCAP log.
@@ -237,7 +233,8 @@ def run_alignment(
     scenario_map = ScenarioMap.load(cfg.scenario_map) if cfg.scenario_map else ScenarioMap()
     work_dir = Path(tempfile.mkdtemp(prefix="uqreplay-")) if work_dir is None else work_dir
     workers = cfg.workers or default_workers()
-    shards = plan_time_shards(contents, workers) if workers > 1 and can_fork() else [(None, None)]
+    topics = [c.topic for c in contents.prediction_channels]
+    shards = plan_time_shards(path, topics, workers) if workers > 1 and can_fork() else [(None, None)]
     merged = None
     if len(shards) > 1:
         def job(i: int, report: Callable[[int], None]) -> _RangeResult:

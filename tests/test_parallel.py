@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,9 +49,10 @@ def test_a_jobs_error_is_raised_here_with_its_message_and_no_worker_is_left() ->
 
 def test_time_ranges_cover_the_log_once_and_small_logs_are_one_range(demo_log, monkeypatch) -> None:
     contents = log_mod.read_log(demo_log, ReadConfig())
-    assert log_mod.plan_time_shards(contents, 4) == [(None, None)]  # 15 MB: under 32 MB per worker
+    topics = [c.topic for c in contents.prediction_channels]
+    assert log_mod.plan_time_shards(demo_log, topics, 4) == [(None, None)]  # 15 MB: under 32 MB per worker
     monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
-    shards = log_mod.plan_time_shards(contents, 3)
+    shards = log_mod.plan_time_shards(demo_log, topics, 3)
     assert len(shards) == 3 and shards[0][0] is None and shards[-1][1] is None
     assert all(a[1] == b[0] for a, b in zip(shards[:-1], shards[1:]))
     assert all(a < b for a, b in (s for s in shards[1:-1]))
@@ -68,7 +68,9 @@ def test_time_ranges_cover_the_log_once_and_small_logs_are_one_range(demo_log, m
 @needs_fork
 def test_two_processes_give_the_one_process_tables(demo_log, tmp_path, monkeypatch) -> None:
     """Every stored column of every instance equals the one-process pass, in the same order, except
-    route_id (an index into its batch's routes, and batches are cut differently at a range boundary)."""
+    route_id (an index into its batch's routes, and batches are cut differently at a range boundary). The
+    Frenet coordinates depend on a batch's make-up only through float64 rounding (1e-14 m), which can flip
+    the last bit of a stored float32: they are compared to 1e-5 m, the rest exactly."""
     monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
     one = run_alignment(demo_log, ReadConfig(workers=1), work_dir=tmp_path / "one")
     two = run_alignment(demo_log, ReadConfig(workers=2), work_dir=tmp_path / "two")
@@ -85,8 +87,12 @@ def test_two_processes_give_the_one_process_tables(demo_log, tmp_path, monkeypat
         for col in a:
             if col == "route_id":
                 continue
-            np.testing.assert_array_equal(a[col], b[col], err_msg=col)
-        np.testing.assert_array_equal(load_instances(one.stores[key]).err_sd_m, load_instances(two.stores[key]).err_sd_m)
+            if col.endswith("_sd_m"):
+                np.testing.assert_array_equal(np.isnan(a[col]), np.isnan(b[col]), err_msg=col)
+                np.testing.assert_allclose(a[col], b[col], rtol=0, atol=1e-5, err_msg=col)
+            else:
+                np.testing.assert_array_equal(a[col], b[col], err_msg=col)
+        np.testing.assert_allclose(load_instances(one.stores[key]).err_sd_m, load_instances(two.stores[key]).err_sd_m, rtol=0, atol=1e-5)
     assert one.warnings == two.warnings and one.topics == two.topics
 
 
@@ -119,3 +125,33 @@ def test_a_directory_of_parts_with_different_k_reads_as_one_table_padded(tmp_pat
     assert second["mode_mask"].tolist() == [[True, True, False]] * 2
     assert second["mode_prob"][:, 2].tolist() == [0.0, 0.0]
     np.testing.assert_array_equal(second["t0_ns"], [100, 100])
+
+
+@needs_fork
+def test_small_channels_read_on_two_processes_equal_one(demo_log, monkeypatch, tmp_path) -> None:
+    """Tracks (every row, agent order, ego), tags and the map read on two processes equal one process's;
+    the workers' track files are gone afterwards."""
+    import tempfile
+
+    from replay.io.row_blocks import RowBlocks
+
+    monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
+    monkeypatch.setattr(RowBlocks, "BLOCK_ROWS", 4096)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    one = log_mod.read_log(demo_log, ReadConfig(workers=1))
+    two = log_mod.read_log(demo_log, ReadConfig(workers=2))
+    assert list(tmp_path.iterdir()) == []  # the spilled parts were adopted and unlinked
+    a, b = one.tracks, two.tracks
+    assert a.t_ns.size > 10_000
+    for name in ("agent_ids", "category", "is_ego", "size_m", "offsets", "agent_index", "t_ns", "xy_m", "heading_rad", "velocity_m_per_s"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_array_equal(one.tags.type_name, two.tags.type_name)
+    np.testing.assert_array_equal(one.tags.start_ns, two.tags.start_ns)
+    assert one.tags.agent_ids == two.tags.agent_ids
+    np.testing.assert_array_equal(one.lane_map.width_m, two.lane_map.width_m)
+    # A window of the adopted store equals the window of the one-process store.
+    w1 = log_mod.read_log(demo_log, ReadConfig(workers=1)).track_source.window(a.t_ns.min() + 10**10, a.t_ns.min() + 3 * 10**10)
+    w2 = log_mod.read_log(demo_log, ReadConfig(workers=2)).track_source.window(a.t_ns.min() + 10**10, a.t_ns.min() + 3 * 10**10)
+    assert w1.t_ns.size > 100
+    np.testing.assert_array_equal(w1.xy_m, w2.xy_m)
+    np.testing.assert_array_equal(w1.offsets, w2.offsets)

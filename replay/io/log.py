@@ -16,6 +16,8 @@ without ``--map`` gives a warning, and the run goes on without a map.
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +30,7 @@ from replay.io import autoware, native
 from replay.io.channels import ChannelInfo, channels_with, scan_channels
 from replay.io.mcap_source import ReadReport, iter_messages, read_summary
 from replay.model import LaneMap, PredictionBatch, PredictorId, ScenarioTags, Tracks
+from replay.parallel import can_fork, default_workers, run_jobs
 
 TRACK_SCHEMAS = f"{native.SCHEMA_TRACKS} or autoware_perception_msgs/msg/TrackedObjects"
 PREDICTION_SCHEMAS = f"{native.SCHEMA_PREDICTIONS} or autoware_perception_msgs/msg/PredictedObjects"
@@ -108,6 +111,12 @@ class _Decoders:
 def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> LogContents:
     """Read the channel list and the small channels of ``path``.
 
+    With ``cfg.workers`` > 1, a complete summary and native small channels only, the log is read as
+    consecutive log-time ranges on worker processes (:func:`plan_time_shards`, :mod:`replay.parallel`):
+    each spills its tracks to a file of its own, adopted here in order. The result equals a one-process read
+    for a log written in time order (the usual case); rows of a log written out of order arrive in another
+    order, which only changes which of two rows with the same agent and stamp is kept.
+
     Raises:
         MissingChannelError: no track or no prediction channel; lists the channels found and ``--topic``.
         LogFormatError: a malformed message, naming topic, log time and field.
@@ -130,35 +139,33 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
             report.warn(f"{path}: --topic {role.value}={topic}: the log has no channel {topic}; {_found(channels)}")
     small = {c.topic: c for c in channels if c.role in (Role.MAP, Role.TRACKS, Role.SCENARIO, Role.EGO)}
     use_log_time = cfg.time_source is TimeSource.LOG
-    acc = native.TracksAccumulator(use_log_time=use_log_time, spill=True)
-    aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
-    decoders = _Decoders()
-    map_msgs: list[native.RawMessage] = []
-    aw_map: tuple[str, bytes] | None = None
-    tag_msgs: list[native.RawMessage] = []
-    # File order: bounded memory and no log-time merge of chunks; tracks are sorted when built, and the map
-    # kept is the one with the latest log time.
-    aw_map_time = -1
-    for schema, ch, msg in iter_messages(path, list(small), report, log_time_order=False):
-        info = small[ch.topic]
-        if info.convention == autoware.CONVENTION:
-            dec = decoders.get(schema, ch)
-            if dec.kind == autoware.KIND_TRACKED:
-                aw_tracks.add_objects(dec.objects(msg.data, msg.log_time), dec.labels, msg.log_time)
-            elif dec.kind == autoware.KIND_ODOMETRY:
-                aw_tracks.add_ego(dec.odometry(msg.data, msg.log_time), msg.log_time)
-            elif dec.kind == autoware.KIND_MAP and msg.log_time >= aw_map_time:
-                aw_map_time = msg.log_time
-                aw_map = (ch.topic, dec.map_bytes(msg.data, msg.log_time)[1])
-            continue
-        raw = native.RawMessage(ch.topic, msg.log_time, msg.data)
-        role = info.role
-        if role is Role.TRACKS:
-            acc.add(raw)
-        elif role is Role.MAP:
-            map_msgs.append(raw)
-        elif role is Role.SCENARIO:
-            tag_msgs.append(raw)
+    native_only = all(c.convention != autoware.CONVENTION for c in small.values())
+    workers = cfg.workers or default_workers()
+    ranges = plan_time_shards(path, list(small), workers) if workers > 1 and native_only and can_fork() else [(None, None)]
+    if len(ranges) > 1:
+        # Consecutive stretches of the log on worker processes: each spills its tracks to a file of its own,
+        # adopted here. (Autoware tracks are held in memory: read in one process.)
+        spill_dir = Path(tempfile.mkdtemp(prefix="uqreplay-tracks-"))
+        try:
+            parts = run_jobs(
+                lambda i, _: _read_small(path, small, ranges[i], use_log_time, spill_dir / f"tracks{i:03d}.bin"), len(ranges)
+            )
+            acc = native.TracksAccumulator.merged([p.tracks for p in parts], use_log_time=use_log_time)
+        finally:
+            shutil.rmtree(spill_dir, ignore_errors=True)
+        aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
+        map_msgs = [m for p in parts for m in p.map_msgs]
+        tag_msgs = [m for p in parts for m in p.tag_msgs]
+        aw_map = None
+        for p in parts:
+            for w in p.warnings:
+                report.warn(w)
+            report.messages_read += p.messages_read
+            report.truncated |= p.truncated
+    else:
+        acc = native.TracksAccumulator(use_log_time=use_log_time, spill=True)
+        aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
+        map_msgs, aw_map, tag_msgs = _read_into(path, small, None, report, acc, aw_tracks)
     lane_map = _load_map(path, map_msgs, aw_map, cfg, report)
     if aw_tracks.num_rows:  # Autoware tracks are held in memory: no windows
         source = TrackSource(lambda: _merge_tracks(acc.build(), aw_tracks.build()))
@@ -181,6 +188,68 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
         report=report,
         warnings=list(report.warnings),
     )
+
+
+@dataclass
+class _SmallPart:
+    """The small channels of one stretch of a log, read on a worker process (picklable)."""
+
+    tracks: native.TracksPart
+    map_msgs: list[native.RawMessage]
+    tag_msgs: list[native.RawMessage]
+    warnings: list[str]
+    messages_read: int
+    truncated: bool
+
+
+def _read_small(
+    path: Path, small: dict[str, ChannelInfo], time_range: tuple[int | None, int | None], use_log_time: bool, spill: Path
+) -> _SmallPart:
+    """Read the native small channels of one log-time range (in a worker process)."""
+    report = ReadReport(path)
+    acc = native.TracksAccumulator(use_log_time=use_log_time, spill_path=spill)
+    map_msgs, _, tag_msgs = _read_into(path, small, time_range, report, acc, None)
+    return _SmallPart(acc.finish(), map_msgs, tag_msgs, report.warnings, report.messages_read, report.truncated)
+
+
+def _read_into(
+    path: Path,
+    small: dict[str, ChannelInfo],
+    time_range: tuple[int | None, int | None] | None,
+    report: ReadReport,
+    acc: native.TracksAccumulator,
+    aw_tracks: autoware.AutowareTracks | None,
+) -> tuple[list[native.RawMessage], tuple[str, bytes] | None, list[native.RawMessage]]:
+    """Read the small channels (of ``time_range``; None: the whole file, in file order) into ``acc`` and
+    ``aw_tracks``; returns the native map messages, the latest Autoware map and the tag messages."""
+    decoders = _Decoders()
+    map_msgs: list[native.RawMessage] = []
+    aw_map: tuple[str, bytes] | None = None
+    tag_msgs: list[native.RawMessage] = []
+    # File order: bounded memory and no log-time merge of chunks; tracks are sorted when built, and the map
+    # kept is the one with the latest log time.
+    aw_map_time = -1
+    for schema, ch, msg in iter_messages(path, list(small), report, log_time_order=False, time_range=time_range):
+        info = small[ch.topic]
+        if info.convention == autoware.CONVENTION:
+            dec = decoders.get(schema, ch)
+            if dec.kind == autoware.KIND_TRACKED:
+                aw_tracks.add_objects(dec.objects(msg.data, msg.log_time), dec.labels, msg.log_time)
+            elif dec.kind == autoware.KIND_ODOMETRY:
+                aw_tracks.add_ego(dec.odometry(msg.data, msg.log_time), msg.log_time)
+            elif dec.kind == autoware.KIND_MAP and msg.log_time >= aw_map_time:
+                aw_map_time = msg.log_time
+                aw_map = (ch.topic, dec.map_bytes(msg.data, msg.log_time)[1])
+            continue
+        raw = native.RawMessage(ch.topic, msg.log_time, msg.data)
+        role = info.role
+        if role is Role.TRACKS:
+            acc.add(raw)
+        elif role is Role.MAP:
+            map_msgs.append(raw)
+        elif role is Role.SCENARIO:
+            tag_msgs.append(raw)
+    return map_msgs, aw_map, tag_msgs
 
 
 def _load_map(
@@ -254,10 +323,12 @@ def _config_key(base: str, config: tuple) -> str:
 SHARD_MIN_BYTES = 32 << 20  # compressed prediction chunks per worker process, at least
 
 
-def plan_time_shards(contents: LogContents, n: int, min_bytes: int | None = None) -> list[tuple[int | None, int | None]]:
-    """Split the prediction channels into up to ``n`` log-time ranges of about equal compressed size.
+def plan_time_shards(
+    path: Path, topics: list[str], n: int, min_bytes: int | None = None
+) -> list[tuple[int | None, int | None]]:
+    """Split the channels ``topics`` into up to ``n`` log-time ranges of about equal compressed size.
 
-    From the summary's chunk index: the chunks holding prediction messages, in order of their first log time,
+    From the summary's chunk index: the chunks holding messages of ``topics``, in order of their first log time,
     cut where the running compressed size crosses each n-th. Every range holds at least ``min_bytes`` of
     chunks (a small log is one range). Without a complete summary there is one range, ``(None, None)``: the
     whole log, in file order.
@@ -266,11 +337,11 @@ def plan_time_shards(contents: LogContents, n: int, min_bytes: int | None = None
         ``[(start, end), ...]`` in time order: ``start <= log_time < end``, None meaning open; together they
         cover every log time exactly once.
     """
-    summary, _ = read_summary(contents.path)
+    summary, _ = read_summary(path)
     if summary is None or n <= 1:
         return [(None, None)]
-    topics = {c.topic for c in contents.prediction_channels}
-    ids = {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+    wanted = set(topics)
+    ids = {cid for cid, ch in summary.channels.items() if ch.topic in wanted}
     chunks = sorted(
         (ci for ci in summary.chunk_indexes if ids.intersection(ci.message_index_offsets)),
         key=lambda ci: (ci.message_start_time, ci.chunk_start_offset),

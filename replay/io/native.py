@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,7 +16,7 @@ import orjson
 
 from replay.errors import LogFormatError
 from replay.io.packed import PackedError, pack, unpack
-from replay.io.row_blocks import RowBlocks
+from replay.io.row_blocks import RowBlocks, SpilledRows
 from replay.model import LaneMap, PredictionBatch, PredictorId, ScenarioTags, Tracks
 from replay.typing import NDArrayInt
 
@@ -114,13 +115,13 @@ class TracksAccumulator:
     preallocated blocks. About 40 bytes per observation, against 56 in the built :class:`Tracks`.
     """
 
-    def __init__(self, use_log_time: bool = False, spill: bool = False) -> None:
+    def __init__(self, use_log_time: bool = False, spill: bool = False, spill_path: Path | None = None) -> None:
         self._use_log_time = use_log_time
         f32 = np.float32
         self._rows = RowBlocks(
             {"id": ((), np.int32), "t": ((), np.int64), "xy": ((2,), f32), "yaw": ((), f32), "v": ((2,), f32),
              "size": ((2,), f32), "cat": ((), np.int16)},
-            time_column="t", spill=spill,
+            time_column="t", spill=spill, spill_path=spill_path,
         )
         # Agent ids and categories become small integer codes as they arrive: one string per agent, not
         # one per observation, keeps a long log's tracks compact while they are collected.
@@ -231,6 +232,38 @@ class TracksAccumulator:
     def close(self) -> None:
         """Delete the spilled rows."""
         self._rows.close()
+
+    def finish(self) -> TracksPart:
+        """Everything collected, on disk, for :meth:`merged` in another process (made with ``spill_path``)."""
+        return TracksPart(self._rows.finish(), list(self._id_code), list(self._cat_code), frozenset(self._ego), self.messages)
+
+    @classmethod
+    def merged(cls, parts: Sequence[TracksPart], use_log_time: bool = False) -> TracksAccumulator:
+        """One accumulator over ``parts`` (read from consecutive stretches of a log), in order.
+
+        Agent ids and categories get this accumulator's codes; the parts' rows are translated as they are read.
+        """
+        acc = cls(use_log_time=use_log_time)
+        translate = []
+        for part in parts:
+            ids = np.fromiter((acc._id_code.setdefault(i, len(acc._id_code)) for i in part.ids), np.int64, len(part.ids))
+            cats = np.fromiter((acc._cat_code.setdefault(c, len(acc._cat_code)) for c in part.categories), np.int64, len(part.categories))
+            translate.append({"id": ids, "cat": cats})
+            acc._ego |= part.ego
+            acc.messages += part.messages
+        acc._rows = RowBlocks.adopt([p.rows for p in parts], translate, time_column="t")
+        return acc
+
+
+@dataclass(frozen=True)
+class TracksPart:
+    """What a :class:`TracksAccumulator` collected in a worker process: its rows on disk and its code tables."""
+
+    rows: SpilledRows
+    ids: list[str]  # agent id of each code
+    categories: list[str]  # category of each code
+    ego: frozenset[str]
+    messages: int
 
 
 def decode_scenario_tags(msgs: Sequence[RawMessage]) -> ScenarioTags:

@@ -14,9 +14,11 @@ as in the whole log.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
@@ -26,13 +28,29 @@ ColumnSpec = dict[str, tuple[tuple[int, ...], np.dtype | type]]
 
 @dataclass(frozen=True)
 class _Spilled:
-    """One block on disk: where each column is, its dtype when written, and the block's time range."""
+    """One block on disk: where each column is, its dtype when written, and the block's time range.
+
+    ``file`` indexes the store's files; ``translate`` maps a column's stored codes to the store's codes
+    (blocks adopted from another process's store, which numbered its codes on its own).
+    """
 
     rows: int
     offsets: dict[str, int]
     dtypes: dict[str, np.dtype]
     t_min: int
     t_max: int
+    file: int = 0
+    translate: dict[str, np.ndarray] | None = None
+
+
+@dataclass(frozen=True)
+class SpilledRows:
+    """A finished store on disk, handed from a worker process to its parent (picklable)."""
+
+    path: Path
+    blocks: list[_Spilled]
+    spec: ColumnSpec
+    rows: int
 
 
 class RowBlocks:
@@ -46,15 +64,53 @@ class RowBlocks:
 
     BLOCK_ROWS = 1 << 16
 
-    def __init__(self, columns: ColumnSpec, time_column: str | None = None, spill: bool = False) -> None:
+    def __init__(
+        self, columns: ColumnSpec, time_column: str | None = None, spill: bool = False, spill_path: Path | None = None
+    ) -> None:
         self._spec = dict(columns)
         self._time = time_column
         self._full: list[dict[str, np.ndarray]] = []
         self._spilled: list[_Spilled] = []
-        self._file: BinaryIO | None = tempfile.TemporaryFile(prefix="uqreplay-rows-") if spill else None
+        self._path = spill_path
+        if spill_path is not None:
+            self._file: BinaryIO | None = spill_path.open("w+b")
+        else:
+            self._file = tempfile.TemporaryFile(prefix="uqreplay-rows-") if spill else None
+        self._files: list[BinaryIO] = [self._file] if self._file is not None else []
         self._cur: dict[str, np.ndarray] | None = None
         self._used = 0
         self.rows = 0
+
+    def finish(self) -> SpilledRows:
+        """Spill the last block, close the file and describe it (a store made with ``spill_path``)."""
+        if self._path is None:
+            raise ValueError("RowBlocks.finish needs a store made with spill_path")
+        if self._cur is not None and self._used:
+            self._spill({k: v[: self._used] for k, v in self._cur.items()})
+        self._cur, self._used = None, 0
+        self.close()
+        return SpilledRows(self._path, list(self._spilled), dict(self._spec), self.rows)
+
+    @classmethod
+    def adopt(cls, parts: list[SpilledRows], translate: list[dict[str, np.ndarray]], time_column: str) -> RowBlocks:
+        """One store over the finished stores ``parts``, in order, their codes mapped by ``translate``.
+
+        Their files are opened and unlinked at once: nothing is left on disk once the store is closed.
+        """
+        spec = dict(parts[0].spec)
+        for p in parts[1:]:
+            for name, (shape, dt) in p.spec.items():
+                if np.dtype(dt) == np.float64:
+                    spec[name] = (shape, np.float64)
+        store = cls(spec, time_column=time_column)
+        for i, (part, tr) in enumerate(zip(parts, translate)):
+            f = part.path.open("rb")
+            part.path.unlink()
+            store._files.append(f)
+            for b in part.blocks:
+                store._spilled.append(dataclasses.replace(b, file=i, translate=tr or None))
+            store.rows += part.rows
+        return store
 
     def _new_block(self, at_least: int) -> None:
         if self._cur is not None and self._used:
@@ -105,9 +161,11 @@ class RowBlocks:
         shape, dt = self._spec[name]
         arr = np.empty((block.rows, *shape), dtype=block.dtypes[name])
         # pread, not seek + read: forked worker processes share the file's offset with their parent.
-        got = os.preadv(self._file.fileno(), [memoryview(arr).cast("B")], block.offsets[name])
+        got = os.preadv(self._files[block.file].fileno(), [memoryview(arr).cast("B")], block.offsets[name])
         if got != arr.nbytes:
             raise OSError(f"the temporary track store is short at byte {block.offsets[name]}")
+        if block.translate is not None and name in block.translate:
+            arr = block.translate[name][arr]
         return arr.astype(dt, copy=False)
 
     def _blocks(self, names: tuple[str, ...], t_lo: int | None = None, t_hi: int | None = None):  # noqa: ANN202
@@ -155,7 +213,8 @@ class RowBlocks:
         }
 
     def close(self) -> None:
-        """Delete the spill file (also done by the OS when the process ends)."""
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        """Close the spill files (an anonymous one is deleted by the OS, also when the process ends)."""
+        for f in self._files:
+            f.close()
+        self._files = []
+        self._file = None
