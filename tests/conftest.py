@@ -14,6 +14,17 @@ DEMO = ROOT / "sample_logs" / "demo.mcap"
 SHARED = ROOT.parent / "shared" / "data"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _temporary_files_under_pytest(tmp_path_factory: pytest.TempPathFactory):
+    """Library calls without a work_dir make their own temporary folders: keep them under pytest's basetemp
+    (removed with old runs), not in the system's /tmp."""
+    import tempfile
+
+    saved = tempfile.tempdir
+    tempfile.tempdir = str(tmp_path_factory.mktemp("tmp"))
+    yield
+    tempfile.tempdir = saved
+
 
 @pytest.fixture(scope="session")
 def demo_log() -> Path:

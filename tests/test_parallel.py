@@ -155,3 +155,27 @@ def test_small_channels_read_on_two_processes_equal_one(demo_log, monkeypatch, t
     assert w1.t_ns.size > 100
     np.testing.assert_array_equal(w1.xy_m, w2.xy_m)
     np.testing.assert_array_equal(w1.offsets, w2.offsets)
+
+
+@needs_fork
+def test_a_malformed_message_in_a_workers_range_stops_the_pass_with_its_line(demo_log, tmp_path, monkeypatch) -> None:
+    """A prediction message whose shape contradicts its fields, late in the log (a worker's range), ends the
+    pass with the reader's one line naming topic and log time; no worker is left."""
+    import orjson
+    from mcap.reader import make_reader
+
+    from replay.io.native_writer import write_messages
+
+    with demo_log.open("rb") as f:
+        msgs = [(ch.topic, schema.name, m.log_time, m.data) for schema, ch, m in make_reader(f).iter_messages()]
+    last = max(i for i, m in enumerate(msgs) if m[0] == "/prediction/v1")
+    obj = orjson.loads(msgs[last][3])
+    obj["horizon_steps"] = 79  # xy_m holds 80 steps
+    msgs[last] = (*msgs[last][:3], orjson.dumps(obj))
+    bad = tmp_path / "bad.mcap"
+    write_messages(bad, msgs)
+    monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
+    assert len(log_mod.plan_time_shards(bad, ["/prediction/v1", "/prediction/v2"], 2)) == 2
+    with pytest.raises(LogFormatError, match=rf"topic /prediction/v1 at log time {msgs[last][2]}: .*xy_m"):
+        run_alignment(bad, ReadConfig(workers=2), work_dir=tmp_path / "w")
+    assert mp.active_children() == []
