@@ -88,10 +88,13 @@ elif mode == "pipeline":
     timed(S.AlignedWriter, "write", "parquet spill")
     # The Parquet encode-and-write alone, inside the spill (the rest of it: float32 casts, padding, Arrow arrays).
     timed(S.pq.ParquetWriter, "write_table", "parquet write_table")
+    if os.environ.get("UQREPLAY_BENCH_NO_SPILL") == "1":
+        # The issue's definition, read + decode + align + Frenet (+ classification): no table is written.
+        S.AlignedWriter.write = lambda self, aligned, keep=None: None
     with tempfile.TemporaryDirectory() as d:
         res = P.run_alignment(path, ReadConfig(workers=workers), work_dir=Path(d))
         extra = {k: c.total("complete") + c.total("partial") + c.total("no_future") for k, c in res.counts.items()}
-        extra["parts"] = max(len(S.store_parts(p)) for p in res.stores.values())
+        extra["parts"] = max((len(S.store_parts(p)) for p in res.stores.values()), default=0)
     extra["kernels"] = "numba" if _kernels.enabled() else "numpy"
     extra["stages"] = dict(stages)
 else:
@@ -103,13 +106,13 @@ print(json.dumps({"seconds": dt, "peak_rss_mb": rss, "worker_rss_mb": child, **e
 '''
 
 
-def measure(mode: str, path: Path, numba: bool = True, workers: int = 1) -> dict:
+def measure(mode: str, path: Path, numba: bool = True, workers: int = 1, spill: bool = True) -> dict:
     """Run one measurement in a fresh interpreter and return its JSON line.
 
     ``numba`` False sets UQREPLAY_NUMBA=0 in the child: the pure-numpy path. ``workers``: processes of the
-    pass (0: the default, the machine's cores up to 4).
+    pass (0: the default, the machine's cores up to 4). ``spill`` False writes no aligned table.
     """
-    env = {**os.environ, "UQREPLAY_NUMBA": "1" if numba else "0"}
+    env = {**os.environ, "UQREPLAY_NUMBA": "1" if numba else "0", "UQREPLAY_BENCH_NO_SPILL": "0" if spill else "1"}
     out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path), str(workers)], capture_output=True, text=True, env=env)
     if out.returncode:
         raise SystemExit(f"benchmark child {mode} failed:\n{out.stderr}")
@@ -153,6 +156,10 @@ def main() -> None:
         help="comma-separated process counts of the pass to measure (0: the default, the machine's cores up to 4)",
     )
     ap.add_argument("--stages", action="store_true", help="also print wall time per stage of each one-process pass")
+    ap.add_argument(
+        "--without-spill", action="store_true",
+        help="also time each pass without writing the aligned tables (read + decode + align + Frenet + classify)",
+    )
     args = ap.parse_args()
     from replay import _kernels
     from replay.pipeline import default_workers
@@ -173,10 +180,14 @@ def main() -> None:
                 pipe = min(
                     (measure("pipeline", path, kind == "numba", w) for _ in range(args.repeats)), key=lambda r: r["seconds"]
                 )
+                if args.without_spill:
+                    pipe["no_spill_s"] = min(
+                        measure("pipeline", path, kind == "numba", w, spill=False)["seconds"] for _ in range(args.repeats)
+                    )
                 rows.append((path, kind, w or default_workers(), bare, pipe))
     print(
         f"{'log':24s} {'MB':>5s} {'msgs':>7s} {'kernels':>7s} {'procs':>5s} {'bare s':>7s} {'pass s':>7s} {'ratio':>6s} "
-        f"{'RSS bare':>9s} {'RSS pass':>9s} {'RSS worker':>10s}"
+        f"{'RSS bare':>9s} {'RSS pass':>9s} {'RSS worker':>10s}" + (f" {'no-spill s':>10s} {'ratio':>6s}" if args.without_spill else "")
     )
     for path, kind, w, bare, pipe in rows:
         # procs: processes the pass ran on (a log under 32 MB of predictions per worker uses fewer).
@@ -185,6 +196,7 @@ def main() -> None:
             f"{path.name:24s} {path.stat().st_size / 1e6:5.0f} {bare['messages']:7d} {pipe['kernels']:>7s} "
             f"{pipe['parts']:5d} {bare['seconds']:7.2f} {pipe['seconds']:7.2f} {pipe['seconds'] / bare['seconds']:6.2f} "
             f"{bare['peak_rss_mb']:8.0f}M {pipe['peak_rss_mb']:8.0f}M {worker}"
+            + (f" {pipe['no_spill_s']:10.2f} {pipe['no_spill_s'] / bare['seconds']:6.2f}" if args.without_spill else "")
         )
     if args.stages:
         for path, kind, w, _, pipe in rows:
@@ -203,6 +215,8 @@ def main() -> None:
                     f"[{kind}, {w} procs] peak RSS per process grows {peak_b / peak_a:.2f}x while the log grows "
                     f"{p1.stat().st_size / p0.stat().st_size:.2f}x ({grow:+.0f} MB per 100 MB of log)"
                 )
+    if args.without_spill:
+        print("no-spill = the same pass writing no aligned table: read + decode + align + Frenet + classify")
     print(
         "ratio = (read + decode + align + Frenet + classify + spill) / bare mcap read (NonSeekingReader, "
         "validate_crcs=True), same file, same run; the numba pass includes loading its cached kernels (~0.6 s)"
