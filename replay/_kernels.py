@@ -517,6 +517,18 @@ def nearest_on_polyline(
     return out_j, out_d2, out_tc
 
 
+@_jit_inline
+def _lane_dist2(x, y, k, ax, ay, ux, uy, length, ray):  # noqa: ANN001, ANN202
+    """Squared distance from (x, y) to lane segment k, clipped at its start, and at its end unless ``ray``."""
+    wx = x - ax[k]
+    wy = y - ay[k]
+    t = wx * ux[k] + wy * uy[k]
+    tc = min(max(t, 0.0), np.inf if ray else length[k])
+    a = wx - tc * ux[k]
+    b = wy - tc * uy[k]
+    return a * a + b * b
+
+
 @_jit
 def _distance_to_lanes(ax, ay, ux, uy, length, run_cx, run_cy, run_r, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
     """Distance from each point to its lane's centerline (``_MapGeometry.nearest_on_lane``'s compiled dense
@@ -542,13 +554,7 @@ def _distance_to_lanes(ax, ay, ux, uy, length, run_cx, run_cy, run_r, seg_off, l
         best = np.inf
         best_k = j
         for k in (j, last):
-            wx = x - ax[k]
-            wy = y - ay[k]
-            t = wx * ux[k] + wy * uy[k]
-            tc = min(max(t, 0.0), np.inf if (extend_end and k == last) else length[k])
-            a = wx - tc * ux[k]
-            b = wy - tc * uy[k]
-            d2 = a * a + b * b
+            d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, extend_end and k == last)
             if d2 < best:
                 best = d2
                 best_k = k
@@ -567,13 +573,7 @@ def _distance_to_lanes(ax, ay, ux, uy, length, run_cx, run_cy, run_r, seg_off, l
                 for _ in range(_RUN):
                     if k < s0 or k > last:
                         break
-                    wx = x - ax[k]
-                    wy = y - ay[k]
-                    t = wx * ux[k] + wy * uy[k]
-                    tc = min(max(t, 0.0), np.inf if (extend_end and k == last) else length[k])
-                    a = wx - tc * ux[k]
-                    b = wy - tc * uy[k]
-                    d2 = a * a + b * b
+                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, extend_end and k == last)
                     if d2 < best:
                         best = d2
                         best_k = k
