@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -29,8 +30,9 @@ def default_workers() -> int:
 
 
 def can_fork() -> bool:
-    """True where worker processes can be forked (Linux; not Windows, and macOS defaults to spawn)."""
-    return "fork" in mp.get_all_start_methods()
+    """True where worker processes are forked: Linux. (Windows cannot fork; on macOS forking a process that
+    has loaded system frameworks can crash, so there the pass runs in one process.)"""
+    return sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods()
 
 
 def _init_worker() -> None:

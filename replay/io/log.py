@@ -157,6 +157,7 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
         map_msgs = [m for p in parts for m in p.map_msgs]
         tag_msgs = [m for p in parts for m in p.tag_msgs]
         aw_map = None
+        report.reader = f"seeking, {len(ranges)} log-time ranges on as many processes"
         for p in parts:
             for w in p.warnings:
                 report.warn(w)
