@@ -459,6 +459,7 @@ def run(
             saved=saved.get(key) if saved is not None else None,
             provenance={"split_unit": "agent", "logs": [path.name]},
         )
+        del inst  # one predictor's instances in memory at a time, not two while the next one loads
     return RunResult(alignment, evaluations, cal_cfg, risk_cfg)
 
 
