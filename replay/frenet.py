@@ -136,7 +136,13 @@ _WALK_CHUNK = 16384  # points per chunk of the walk (its working arrays stay in 
 _WALK_ITERATIONS = 8
 _FAST_MIN_POINTS_PER_SEGMENT = 10.0  # points per freshly certified segment below which the brute force is cheaper
 # (a segment's certificate costs about as much as the brute force spends on 8 points)
-_THREADS = max(1, int(os.environ.get("UQREPLAY_FRENET_THREADS", "0") or 0) or min(2, os.cpu_count() or 1))
+def _default_threads(processes: int = 1) -> int:
+    """Threads of the projection: ``UQREPLAY_FRENET_THREADS`` if set, else the cores left to each of
+    ``processes`` processes of the pass, at most 2."""
+    return max(1, int(os.environ.get("UQREPLAY_FRENET_THREADS", "0") or 0) or min(2, (os.cpu_count() or 1) // processes))
+
+
+_THREADS = _default_threads()
 _COMPILED_MIN_POINTS_PER_THREAD = 32768  # the compiled search splits a batch across threads above this
 _ROUTE_CACHE_MAX = 4096  # lane routes whose certificates a map keeps (see _lane_route_walker)
 
@@ -1403,6 +1409,18 @@ def _pool() -> ThreadPoolExecutor:
         if _POOL is None:
             _POOL = ThreadPoolExecutor(max_workers=_THREADS, thread_name_prefix="frenet")
         return _POOL
+
+
+def use_threads_for(processes: int) -> None:
+    """Size the projection's threads for a pass on ``processes`` processes (results do not depend on it)."""
+    global _THREADS, _POOL
+    n = _default_threads(processes)
+    with _POOL_LOCK:
+        if n != _THREADS:
+            _THREADS = n
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)
+                _POOL = None
 
 
 def _forget_pool() -> None:

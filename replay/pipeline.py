@@ -238,11 +238,13 @@ def run_alignment(
     merged = None
     if len(shards) > 1:
         def job(i: int, report: Callable[[int], None]) -> _RangeResult:
+            frenet.use_threads_for(len(shards))  # the cores are shared by the processes
             return _align_range(contents, cfg, scenario_map, work_dir / f"range{i:03d}", shards[i], report)
 
         try:
             merged = _merge_ranges(run_jobs(job, len(shards), progress), work_dir)
         finally:  # the parts were moved out (or, when merged is None, are dropped)
+            frenet.use_threads_for(1)
             for i in range(len(shards)):
                 shutil.rmtree(work_dir / f"range{i:03d}", ignore_errors=True)
     if merged is None:
