@@ -35,7 +35,7 @@ test: $(STAMP) system-deps
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_pipeline.py --stages
+	$(BIN)/python benchmarks/bench_pipeline.py --stages --without-spill
 
 clean:
 	rm -rf out .pytest_cache
