@@ -22,16 +22,19 @@ from replay.align import align
 from replay.config import ReadConfig
 from replay.conformal import CalibrationFile
 from replay.evaluation import CalibrationConfig, Evaluation, Instances, evaluate
-from replay.io.aligned_store import AlignedWriter, StoreMeta, iter_rows, read_columns
+from replay.io.aligned_store import AlignedWriter, StoreMeta, assemble_parts, read_columns, store_parts
 from replay.io.log import LogContents, iter_prediction_batches, plan_time_shards, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
 from replay.io.prefetch import prefetched
 from replay.model import (
-    SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, PredictorId, ScenarioClass, ScenarioTags, Tracks,
+    SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, ScenarioClass, ScenarioTags, Tracks,
 )
 from replay.parallel import can_fork, default_workers, run_jobs
 from replay.reliability import DEFAULT_FAMILIES, Family, RiskConfig
 from replay.scenarios import ScenarioMap, classes_from_map, classes_from_tags
+
+
+_KINDS = ("complete", "partial", "no_future", "dropped_nonfinite")
 
 
 @dataclass
@@ -53,6 +56,14 @@ class Counts:
             self.complete[cls.label] += int((ok & (completeness == Completeness.COMPLETE)).sum())
             self.partial[cls.label] += int((ok & (completeness == Completeness.PARTIAL)).sum())
             self.no_future[cls.label] += int((ok & (completeness == Completeness.NO_FUTURE)).sum())
+
+    def merge(self, other: Counts) -> None:
+        """Add the counts of ``other`` (another part of the same log)."""
+        for kind in _KINDS:
+            mine = getattr(self, kind)
+            for label, v in getattr(other, kind).items():
+                mine[label] += v
+        self.messages += other.messages
 
     def total(self, kind: str) -> int:
         """Sum over classes of one kind of count."""
@@ -250,9 +261,8 @@ def run_alignment(
     if merged is None:
         merged = _align_range(contents, cfg, scenario_map, work_dir, None, progress)
     counts, keys_of_topic = merged.counts, merged.keys_of_topic
-    kinds = ("complete", "partial", "no_future", "dropped_nonfinite")
     for info in contents.prediction_channels:
-        require_nonempty(info, sum(counts[k].total(kind) for k in keys_of_topic.get(info.topic, []) for kind in kinds if k in counts))
+        require_nonempty(info, sum(counts[k].total(kind) for k in keys_of_topic.get(info.topic, []) for kind in _KINDS if k in counts))
     warnings = list(contents.warnings) + [w for w in merged.warnings if w not in contents.warnings]
     for key, c in counts.items():
         dropped = c.total("dropped_nonfinite")
@@ -282,45 +292,34 @@ def _merge_ranges(parts: list[_RangeResult], work_dir: Path) -> _RangeResult | N
             if len(keys) > 1:
                 return None
             meta = part.metas[keys[0]]
-            cfg = (keys[0], meta.num_steps, meta.step_s, meta.first_step)
-            if config_of.setdefault(topic, cfg) != cfg:
+            config = (keys[0], meta.num_steps, meta.step_s, meta.first_step)
+            if config_of.setdefault(topic, config) != config:
                 return None
             topics[topic] = keys
-    counts: dict[str, Counts] = {}
+    counts: dict[str, Counts] = defaultdict(Counts)
     for part in parts:
         for key, c in part.counts.items():
-            total = counts.setdefault(key, Counts())
-            for kind in ("complete", "partial", "no_future", "dropped_nonfinite"):
-                for label, v in getattr(c, kind).items():
-                    getattr(total, kind)[label] += v
-            total.messages += c.messages
+            counts[key].merge(c)
     stores: dict[str, Path] = {}
     metas: dict[str, StoreMeta] = {}
     for key in dict.fromkeys(k for p in parts for k in p.metas):
-        files = [p.stores[key] for p in parts if key in p.stores]
         k_max = max(p.metas[key].num_modes for p in parts if key in p.metas)
         metas[key] = dataclasses.replace(next(p.metas[key] for p in parts if key in p.metas), num_modes=k_max)
-        if not files:
-            continue
-        final = work_dir / files[0].name
-        if len(files) == 1:
-            files[0].replace(final)
-        else:
-            final.mkdir()
-            for i, f in enumerate(files):
-                f.replace(final / f"part-{i:03d}.parquet")
-        stores[key] = final
+        tables = [p.stores[key] for p in parts if key in p.stores]
+        if tables:
+            files = [f for t in tables for f in store_parts(t)]
+            stores[key] = assemble_parts(files, work_dir / tables[0].name)
     warnings = list(dict.fromkeys(w for p in parts for w in p.warnings))
-    return _RangeResult(counts, stores, metas, topics, warnings)
+    return _RangeResult(dict(counts), stores, metas, topics, warnings)
 
 
 class _PredictorStore:
     """The aligned table of one predictor key, robust to a mode count K that varies between batches.
 
-    Batches go to one Parquet part per distinct K (each part padded to its own K). On close, if the key saw
-    more than one K, the parts are streamed back and rewritten into one table padded with NaN (and a False
-    mode mask) to the largest K. T, step_s and first_step are fixed per key: the reader gives every
-    configuration its own key. With a constant K (the usual case) nothing is rewritten.
+    Batches go to one Parquet part per distinct K (each padded to its own K). On close the parts become the
+    table (:func:`replay.io.aligned_store.assemble_parts`): one file with a constant K (the usual case), else a
+    directory of the parts in order of K, read as one table padded with NaN (and a False mode mask) to the
+    largest K. T, step_s and first_step are fixed per key: the reader gives every configuration its own key.
     """
 
     def __init__(self, work_dir: Path, key: str, first: PredictionBatch) -> None:
@@ -336,59 +335,23 @@ class _PredictorStore:
         """Append a batch (rows where ``keep``) to the part of its K."""
         k = aligned.predictions.num_modes
         if k not in self._parts:
-            meta = StoreMeta(self._base.predictor, k, self._base.num_steps, self._base.step_s, self._base.first_step)
+            meta = dataclasses.replace(self._base, num_modes=k)
             self._parts[k] = AlignedWriter(self._stem.with_name(f"{self._stem.name}.K{k}.parquet"), meta)
         self._parts[k].write(aligned, keep=keep)
 
     def close(self) -> None:
-        """Finish the parts and merge them into ``self.path``, padded to the largest K."""
+        """Finish the parts and make them the table ``self.path``."""
         for w in self._parts.values():
             w.close()
-        written = {k: w for k, w in self._parts.items() if w.rows}
-        if not written:
-            return  # nothing kept (every instance dropped): as before, the table is never created
-        k_max = max(written)
-        self.meta = StoreMeta(self._base.predictor, k_max, self._base.num_steps, self._base.step_s, self._base.first_step)
-        if len(written) == 1:
-            written[k_max].path.replace(self.path)
-        else:
-            out = AlignedWriter(self.path, self.meta)
-            try:
-                for k in sorted(written):
-                    for rows in iter_rows(written[k].path):
-                        out.write(_aligned_from_rows(rows, written[k].meta))
-            finally:
-                out.close()
+        written = {k: w for k, w in sorted(self._parts.items()) if w.rows}
         for w in self._parts.values():
-            w.path.unlink(missing_ok=True)
+            if not w.rows:
+                w.path.unlink(missing_ok=True)
         self._parts = {}
-
-
-def _aligned_from_rows(rows: dict[str, np.ndarray], meta: StoreMeta) -> Aligned:
-    """Stored rows back as :class:`Aligned` (to rewrite them at another K)."""
-    batch = PredictionBatch(
-        predictor=PredictorId.parse(meta.predictor),
-        step_s=meta.step_s,
-        first_step=meta.first_step,
-        t0_ns=rows["t0_ns"].astype(np.int64),
-        log_time_ns=rows["log_time_ns"].astype(np.int64),
-        agent_id=rows["agent_id"],
-        xy_m=rows["pred_xy_m"].astype(np.float64),
-        mode_prob=rows["mode_prob"].astype(np.float64),
-        mode_mask=rows["mode_mask"].astype(bool),
-    )
-    return Aligned(
-        predictions=batch,
-        agent_index=rows["agent_index"].astype(np.int64),
-        gt_xy_m=rows["gt_xy_m"].astype(np.float64),
-        gt_valid=rows["gt_valid"].astype(bool),
-        completeness=rows["completeness"].astype(np.int64),
-        scenario=rows["scenario"].astype(np.int64),
-        pred_sd_m=rows["pred_sd_m"].astype(np.float64),
-        gt_sd_m=rows["gt_sd_m"].astype(np.float64),
-        err_sd_m=rows["err_sd_m"].astype(np.float64),
-        route_id=rows["route_id"].astype(np.int64),
-    )
+        if not written:
+            return  # nothing kept (every instance dropped): the table is never created
+        self.meta = dataclasses.replace(self._base, num_modes=max(written))
+        assemble_parts([w.path for w in written.values()], self.path)
 
 
 INSTANCE_COLUMNS = ("err_sd_m", "pred_sd_m", "mode_mask", "mode_prob", "pred_xy_m", "gt_xy_m", "scenario", "agent_id", "t0_ns")

@@ -365,6 +365,7 @@ def test_varying_k_and_t_give_padded_tables_and_one_key_per_configuration(drive:
     assert sorted(result.stores) == [base, f"{base}[T=7,step=0.5s]"]
     assert (result.metas[base].num_modes, result.metas[base].num_steps, result.metas[base].first_step) == (3, 12, 1)
     assert (result.metas[f"{base}[T=7,step=0.5s]"].num_modes, result.metas[f"{base}[T=7,step=0.5s]"].num_steps) == (3, 7)
+    assert result.stores[base].is_dir()  # a part per K, read as one table padded to K = 3
     cols = read_columns(result.stores[base], ("mode_mask", "pred_xy_m", "gt_xy_m", "t0_ns"), filter_complete=False)
     early = cols["t0_ns"] < T0_NS + 1_000_000_000
     assert early.sum() == 20 and cols["mode_mask"][early].sum(axis=1).tolist() == [2] * 20

@@ -19,7 +19,7 @@ from replay.pipeline import load_instances, run_alignment
 needs_fork = pytest.mark.skipif(not can_fork(), reason="worker processes are forked; this platform cannot fork")
 
 
-def _square_with_progress(i: int, report) -> tuple[int, int]:
+def _pid_with_progress(i: int, report) -> tuple[int, int]:
     report(i + 1)
     return i, os.getpid()
 
@@ -33,7 +33,7 @@ def _fails_in_job_2(i: int, report) -> int:
 @needs_fork
 def test_jobs_run_in_order_on_other_processes_and_report_progress() -> None:
     seen = []
-    out = run_jobs(_square_with_progress, 3, seen.append)
+    out = run_jobs(_pid_with_progress, 3, seen.append)
     assert [i for i, _ in out] == [0, 1, 2]
     assert out[0][1] == os.getpid() and out[1][1] != os.getpid() and out[2][1] != os.getpid()
     assert sorted(seen) == [1, 2, 3]

@@ -186,6 +186,18 @@ def store_parts(path: Path) -> list[Path]:
     return [path]
 
 
+def assemble_parts(files: Sequence[Path], dest: Path) -> Path:
+    """Make ``files`` (parts of one table, in order) the table ``dest``: the file itself if there is one, else
+    a directory of ``part-NNN.parquet`` (moved, not copied). Returns ``dest``."""
+    if len(files) == 1:
+        files[0].replace(dest)
+        return dest
+    dest.mkdir()
+    for i, f in enumerate(files):
+        f.replace(dest / f"part-{i:03d}.parquet")
+    return dest
+
+
 def _read_part_meta(path: Path) -> StoreMeta:
     md = pq.read_schema(path).metadata
     return StoreMeta(

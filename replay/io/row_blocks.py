@@ -108,7 +108,7 @@ class RowBlocks:
             part.path.unlink()
             store._files.append(f)
             for b in part.blocks:
-                store._spilled.append(dataclasses.replace(b, file=i, translate=tr or None))
+                store._spilled.append(dataclasses.replace(b, file=i, translate=tr))
             store.rows += part.rows
         return store
 
