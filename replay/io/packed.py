@@ -11,6 +11,7 @@ import binascii
 from typing import Any
 
 import numpy as np
+import pybase64
 
 _DTYPES = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
 
@@ -19,10 +20,21 @@ class PackedError(ValueError):
     """A packed array whose bytes contradict its shape or dtype."""
 
 
+def _b64decode(data: Any) -> bytes:
+    """Base64 text to bytes: strict base64 by pybase64's SIMD decoder (about 10x binascii's speed), anything
+    else (line breaks, stray characters) by binascii, which skips what is not in the alphabet."""
+    if isinstance(data, str):
+        try:
+            return pybase64.b64decode(data, validate=True)
+        except (ValueError, binascii.Error):
+            return binascii.a2b_base64(data)
+    return base64.b64decode(data, validate=False)
+
+
 def pack(array: np.ndarray, dtype: str = "float32") -> dict[str, Any]:
     """Pack ``array`` as ``{"dtype", "shape", "data"}`` (little-endian, C order, base64)."""
     a = np.ascontiguousarray(array, dtype=_DTYPES[dtype])
-    return {"dtype": dtype, "shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode("ascii")}
+    return {"dtype": dtype, "shape": list(a.shape), "data": pybase64.b64encode(a.tobytes()).decode("ascii")}
 
 
 def unpack(
@@ -46,7 +58,7 @@ def unpack(
             dt = _DTYPES[value["dtype"]]
             declared = tuple(int(s) for s in value["shape"])
             data = value["data"]
-            raw = binascii.a2b_base64(data) if isinstance(data, str) else base64.b64decode(data, validate=False)
+            raw = _b64decode(data)
         except KeyError as exc:
             raise PackedError(f"field {field}: packed array lacks {exc} or has an unknown dtype") from None
         except (TypeError, ValueError, binascii.Error) as exc:
