@@ -97,6 +97,23 @@ elif mode == "pipeline":
         extra["parts"] = max((len(S.store_parts(p)) for p in res.stores.values()), default=0)
     extra["kernels"] = "numba" if _kernels.enabled() else "numpy"
     extra["stages"] = dict(stages)
+elif mode == "main":
+    # The whole main job (`uqreplay run LOG`): the pass, calibration and the three outputs, timed by phase.
+    import tempfile
+    import replay.export.mcap_annotate as MA
+    import replay.export.rerun_rrd as RR
+    import replay.export.summary as SU
+    import replay.pipeline as P
+    from replay.cli import cli
+    timed(P, "run_alignment", "pass")
+    import replay.evaluation as E
+    timed(E, "evaluate", "calibrate + measure + discriminate")
+    timed(MA, "write_annotated_mcap", "annotated mcap")
+    timed(RR, "write_rrd", "rerun recording")
+    timed(SU, "build_summary", "summary")
+    with tempfile.TemporaryDirectory() as d:
+        cli.main(["run", str(path), "--out-dir", d, "--workers", str(workers)], standalone_mode=False)
+        extra = {"stages": dict(stages), "parts": 1}
 else:
     raise SystemExit(mode)
 dt = time.perf_counter() - t
@@ -157,6 +174,10 @@ def main() -> None:
     )
     ap.add_argument("--stages", action="store_true", help="also print wall time per stage of each one-process pass")
     ap.add_argument(
+        "--main-job", action="store_true",
+        help="also time the whole main job (uqreplay run: pass, calibration, outputs) and its peak RSS, by phase",
+    )
+    ap.add_argument(
         "--without-spill", action="store_true",
         help="also time each pass without writing the aligned tables (read + decode + align + Frenet + classify)",
     )
@@ -170,6 +191,7 @@ def main() -> None:
         paths = [p for p in paths if p != "numba"] or ["numpy"]
     worker_counts = [int(w) for w in args.workers.split(",")]
     rows = []
+    mains = []
     for size in [float(s) for s in args.sizes_mb.split(",")]:
         path = simulated_log(size, args.seed)
         if "numba" in paths:
@@ -185,6 +207,9 @@ def main() -> None:
                         measure("pipeline", path, kind == "numba", w, spill=False)["seconds"] for _ in range(args.repeats)
                     )
                 rows.append((path, kind, w or default_workers(), bare, pipe))
+        if args.main_job:
+            job = measure("main", path, "numba" in paths, 0)
+            mains.append((path, bare, job))
     print(
         f"{'log':24s} {'MB':>5s} {'msgs':>7s} {'kernels':>7s} {'procs':>5s} {'bare s':>7s} {'pass s':>7s} {'ratio':>6s} "
         f"{'RSS bare':>9s} {'RSS pass':>9s} {'RSS worker':>10s}" + (f" {'no-spill s':>10s} {'ratio':>6s}" if args.without_spill else "")
@@ -215,6 +240,13 @@ def main() -> None:
                     f"[{kind}, {w} procs] peak RSS per process grows {peak_b / peak_a:.2f}x while the log grows "
                     f"{p1.stat().st_size / p0.stat().st_size:.2f}x ({grow:+.0f} MB per 100 MB of log)"
                 )
+    for path, bare, job in mains:
+        st = "  ".join(f"{k} {v:.1f}" for k, v in job["stages"].items())
+        peak = max(job["peak_rss_mb"], job["worker_rss_mb"])
+        print(
+            f"main job, {path.name} ({path.stat().st_size / 1e6:.0f} MB, default workers): {job['seconds']:.1f} s "
+            f"= {job['seconds'] / bare['seconds']:.1f}x the bare read, peak RSS {peak:.0f} MB; by phase (s): {st}"
+        )
     if args.without_spill:
         print("no-spill = the same pass writing no aligned table: read + decode + align + Frenet + classify")
     print(

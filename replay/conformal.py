@@ -27,8 +27,9 @@ radius is written as the string ``"inf"``. ``save_calibration`` / ``load_calibra
 functions here that touch files.
 
 Data conventions (all functions):
-    err_sd_m: (N, K, T, 2) float64 signed errors pred - gt in Frenet metres, last axis (s, d). Absent modes
-        are NaN.
+    err_sd_m: (N, K, T, 2) signed errors pred - gt in Frenet metres, last axis (s, d). Absent modes
+        are NaN. float64, or float32 as stored in the aligned tables: float32 stays float32 and is upcast
+        (exactly) to float64 block by block wherever arithmetic happens, so results equal the float64 path's.
     mode_mask: (N, K) bool, True where the mode exists; at least one mode per instance. Present modes must
         have finite errors at all T steps.
 """
@@ -56,7 +57,8 @@ POOLED_SCENARIO = "all"
 SCHEMA_NAME = "uqreplay.Calibration"
 FORMAT_VERSION = 1
 _INF_JSON = "inf"  # JSON has no infinity; see schemas/uqreplay.Calibration.json
-_RANK_BLOCK_ELEMENTS = 1 << 22  # D2 scores ranked per block in copula_joint_ranks (~32 MB per temporary)
+_RANK_BLOCK_ELEMENTS = 1 << 20  # D2 scores ranked per block in copula_joint_ranks (~8 MB per temporary)
+_SCORE_BLOCK_ELEMENTS = 1 << 21  # instances' errors upcast to float64 per block of about this many (~16 MB)
 
 
 class Method(enum.Enum):
@@ -109,25 +111,51 @@ def n_needed_for_rank(alpha: float | Fraction) -> int:
     return math.ceil((1 - a) / a)
 
 
-def _check_err_mask(err_sd_m: NDArrayFloat, mode_mask: NDArrayBool, name: str) -> None:
-    """Raise CalibrationError unless err is (N, K, T, 2), mask is (N, K), and present modes are finite."""
-    if err_sd_m.ndim != 4 or err_sd_m.shape[-1] != 2 or err_sd_m.shape[2] < 1:
-        raise CalibrationError(f"{name}: expected shape (N, K, T, 2) with T >= 1, got {err_sd_m.shape}")
-    if mode_mask.shape != err_sd_m.shape[:2]:
+def _row_blocks(n_rows: int, per_row: int, elements: int) -> list[slice]:
+    """Consecutive slices of ``n_rows`` rows, each of about ``elements`` elements (at least one row)."""
+    step = max(1, elements // max(1, per_row))
+    return [slice(start, min(start + step, n_rows)) for start in range(0, n_rows, step)]
+
+
+def _float_errors(err_sd_m: Any) -> np.ndarray:
+    """``err_sd_m`` as an array, float32 kept as stored (callers upcast blocks), anything else as float64."""
+    err = np.asarray(err_sd_m)
+    return err if err.dtype == np.float32 else np.asarray(err, dtype=np.float64)
+
+
+def _check_err_mask(err_sd_m: np.ndarray, mode_mask: NDArrayBool, name: str, rows: NDArrayInt | None = None) -> None:
+    """Raise CalibrationError unless err is (N, K, T, 2), mask is (N, K), and present modes are finite.
+
+    Args:
+        err_sd_m: (N, K, T, 2) signed errors, float32 or float64.
+        mode_mask: (N, K) True where the mode exists.
+        name: the argument's name in the messages.
+        rows: if given, check ``err_sd_m[rows]`` and ``mode_mask[rows]`` (indices in the messages are
+            positions in ``rows``), block by block, without gathering the rows at once.
+    """
+    n = err_sd_m.shape[0] if rows is None else int(rows.size)
+    shape, mask_shape = (n, *err_sd_m.shape[1:]), (n, *mode_mask.shape[1:])
+    if len(shape) != 4 or shape[-1] != 2 or shape[2] < 1:
+        raise CalibrationError(f"{name}: expected shape (N, K, T, 2) with T >= 1, got {shape}")
+    if mask_shape != shape[:2]:
         raise CalibrationError(
-            f"{name}: mode mask shape {mode_mask.shape} does not match errors {err_sd_m.shape} (expected (N, K))"
+            f"{name}: mode mask shape {mask_shape} does not match errors {shape} (expected (N, K))"
         )
-    no_mode = ~mode_mask.any(axis=1)
+    no_mode = np.zeros(n, dtype=bool)
+    nonfinite = np.zeros(n, dtype=bool)
+    for sl in _row_blocks(n, int(np.prod(shape[1:])), _SCORE_BLOCK_ELEMENTS):
+        e = err_sd_m[sl] if rows is None else err_sd_m[rows[sl]]
+        m = mode_mask[sl] if rows is None else mode_mask[rows[sl]]
+        no_mode[sl] = ~m.any(axis=1)
+        nonfinite[sl] = (m[:, :, None, None] & ~np.isfinite(e)).any(axis=(1, 2, 3))
     if no_mode.any():
         bad = np.flatnonzero(no_mode)
         raise CalibrationError(
             f"{name}: {bad.size} instance(s) have no valid mode (first index {bad[0]}); drop them before calibration"
         )
-    present = np.broadcast_to(mode_mask[:, :, None, None], err_sd_m.shape)
-    nonfinite = present & ~np.isfinite(err_sd_m)
     if nonfinite.any():
-        n_bad = int(nonfinite.any(axis=(1, 2, 3)).sum())
-        first = int(np.flatnonzero(nonfinite.any(axis=(1, 2, 3)))[0])
+        n_bad = int(nonfinite.sum())
+        first = int(np.flatnonzero(nonfinite)[0])
         raise CalibrationError(
             f"{name}: {n_bad} instance(s) have non-finite errors in a valid mode (first index {first}); "
             "calibration needs all T steps valid"
@@ -140,8 +168,11 @@ def best_mode_index(err_sd_m: NDArrayFloat, mode_mask: NDArrayBool) -> NDArrayIn
     This one rule (fixed in advance, so conformal validity holds) also defines the MAE of the reliability
     models (``replay.metrics.best_mode_mae``). Ties go to the lowest mode index.
 
+    The mean is taken in float64 (float32 errors are upcast block by block, so the index is the float64
+    path's).
+
     Args:
-        err_sd_m: (N, K, T, 2) signed errors in Frenet metres; NaN for absent modes.
+        err_sd_m: (N, K, T, 2) signed errors in Frenet metres, float32 or float64; NaN for absent modes.
         mode_mask: (N, K) True where the mode exists.
 
     Returns:
@@ -155,27 +186,30 @@ def best_mode_index(err_sd_m: NDArrayFloat, mode_mask: NDArrayBool) -> NDArrayIn
         >>> best_mode_index(err, np.array([[True, True]])).tolist()
         [1]
     """
-    err = np.asarray(err_sd_m, dtype=np.float64)
+    err = _float_errors(err_sd_m)
     mask = np.asarray(mode_mask, dtype=bool)
     _check_err_mask(err, mask, "err_sd_m")
-    mean_abs = np.abs(err).mean(axis=(2, 3))
-    mean_abs = np.where(mask, mean_abs, np.inf)
-    return np.argmin(mean_abs, axis=1).astype(np.int64)
+    out = np.empty(err.shape[0], dtype=np.int64)
+    for sl in _row_blocks(err.shape[0], int(np.prod(err.shape[1:])), _SCORE_BLOCK_ELEMENTS):
+        mean_abs = np.abs(np.asarray(err[sl], dtype=np.float64)).mean(axis=(2, 3))
+        out[sl] = np.argmin(np.where(mask[sl], mean_abs, np.inf), axis=1)
+    return out
 
 
 def best_mode_abs_err(err_sd_m: NDArrayFloat, mode_mask: NDArrayBool) -> NDArrayFloat:
     """|err| of each instance's best mode (see ``best_mode_index``).
 
     Args:
-        err_sd_m: (N, K, T, 2) signed errors in Frenet metres.
+        err_sd_m: (N, K, T, 2) signed errors in Frenet metres, float32 or float64.
         mode_mask: (N, K) True where the mode exists.
 
     Returns:
-        (N, T, 2) absolute errors of the best mode.
+        (N, T, 2) float64 absolute errors of the best mode (float32 errors are upcast exactly).
     """
-    err = np.asarray(err_sd_m, dtype=np.float64)
+    err = _float_errors(err_sd_m)
     best = best_mode_index(err, mode_mask)
-    return np.abs(np.take_along_axis(err, best[:, None, None, None], axis=1)[:, 0])
+    picked = np.take_along_axis(err, best[:, None, None, None], axis=1)[:, 0]
+    return np.abs(np.asarray(picked, dtype=np.float64))
 
 
 def _count_leq(sorted_ref: NDArrayFloat, queries: NDArrayFloat) -> NDArrayInt:
@@ -201,30 +235,51 @@ def _count_leq(sorted_ref: NDArrayFloat, queries: NDArrayFloat) -> NDArrayInt:
     return counts[n:]
 
 
+def _count_leq_sorted(sorted_ref_t: NDArrayFloat, queries: NDArrayFloat) -> NDArrayInt:
+    """``_count_leq`` for references already sorted, without stacking them above the queries.
+
+    Args:
+        sorted_ref_t: (C, n) reference values, each row sorted ascending (and free of NaN).
+        queries: (M, C) query values; NaN queries get count n (NaN sorts last).
+
+    Returns:
+        (M, C) int64 counts in 0..n, equal to ``_count_leq(sorted_ref_t.T, queries)``.
+    """
+    out = np.empty(queries.shape, dtype=np.int64)
+    for c in range(queries.shape[1]):
+        out[:, c] = np.searchsorted(sorted_ref_t[c], queries[:, c], side="right")
+    return out
+
+
 def copula_joint_ranks(
-    sorted_d1: NDArrayFloat, err_d2: NDArrayFloat, mask_d2: NDArrayBool
+    sorted_d1: NDArrayFloat, err_d2: NDArrayFloat, mask_d2: NDArrayBool, rows: NDArrayInt | None = None
 ) -> NDArrayInt:
     """Joint CopulaCPTS score of each D2 instance as an integer count: ``n1 * min_k max_{t,c} F_tc(e_iktc)``.
 
+    The counts are exact integers, so the blocks (and float32 errors, compared exactly in float64) do not
+    change them.
+
     Args:
         sorted_d1: (n1, T, 2) best-mode |err| of D1, sorted along axis 0.
-        err_d2: (n2, K, T, 2) signed errors of D2.
-        mask_d2: (n2, K) True where the mode exists.
+        err_d2: (N, K, T, 2) signed errors (float32 or float64) holding the D2 instances.
+        mask_d2: (N, K) True where the mode exists.
+        rows: the D2 instances, as indices into ``err_d2`` (None: every row); gathered block by block.
 
     Returns:
-        (n2,) int64 counts in 0..n1.
+        (n2,) int64 counts in 0..n1, in the order of ``rows``.
     """
     n1, n_steps, _ = sorted_d1.shape
-    n2, n_modes = mask_d2.shape
-    ref = sorted_d1.reshape(n1, n_steps * 2)
+    n_modes = mask_d2.shape[1]
+    n2 = mask_d2.shape[0] if rows is None else int(rows.size)
+    ref_t = np.ascontiguousarray(np.asarray(sorted_d1, dtype=np.float64).reshape(n1, n_steps * 2).T)
     out = np.empty(n2, dtype=np.int64)
     # Blocks of D2 instances bound the temporaries to about _RANK_BLOCK_ELEMENTS per array.
-    block = max(1, _RANK_BLOCK_ELEMENTS // max(1, n_modes * n_steps * 2))
-    for start in range(0, n2, block):
-        sl = slice(start, start + block)
-        e = np.abs(err_d2[sl]).reshape(-1, n_steps * 2)
-        counts = _count_leq(ref, e).reshape(-1, n_modes, n_steps * 2)
-        per_mode = np.where(mask_d2[sl], counts.max(axis=2), n1 + 1)  # an absent mode is never the minimum
+    for sl in _row_blocks(n2, n_modes * n_steps * 2, _RANK_BLOCK_ELEMENTS):
+        e2 = err_d2[sl] if rows is None else err_d2[rows[sl]]
+        m2 = mask_d2[sl] if rows is None else mask_d2[rows[sl]]
+        e = np.abs(np.asarray(e2, dtype=np.float64)).reshape(-1, n_steps * 2)
+        counts = _count_leq_sorted(ref_t, e).reshape(-1, n_modes, n_steps * 2)
+        per_mode = np.where(m2, counts.max(axis=2), n1 + 1)  # an absent mode is never the minimum
         out[sl] = per_mode.min(axis=1)
     return out
 
@@ -421,17 +476,50 @@ def _prepare(
 ) -> _Prepared:
     """Sort the scores once per (scenario, method); see ``_Prepared``."""
     method = Method(method)
-    n1, n2 = err_d1.shape[0], err_d2.shape[0]
-    n_steps = err_d1.shape[2]
+    rows_d1, rows_d2 = np.arange(err_d1.shape[0]), np.arange(err_d2.shape[0])
+    scores_d1 = _instance_scores(err_d1, mask_d1, rows_d1, method)
+    scores_d2 = None if method is Method.COPULA else _instance_scores(err_d2, mask_d2, rows_d2, method)
+    return _prepare_scores(method, err_d1.shape[2], scores_d1, scores_d2, err_d2, mask_d2, rows_d2)
+
+
+def _prepare_scores(
+    method: Method,
+    n_steps: int,
+    scores_d1: NDArrayFloat,
+    scores_d2: NDArrayFloat | None,
+    err_d2: np.ndarray,
+    mask_d2: NDArrayBool,
+    rows_d2: NDArrayInt,
+) -> _Prepared:
+    """``_Prepared`` from per-instance scores (see ``_instance_scores``).
+
+    Args:
+        method: the calibration method.
+        n_steps: T.
+        scores_d1: (n1, T, 2) scores of the D1 instances.
+        scores_d2: (n2, T, 2) scores of the D2 instances (bonferroni, paper; None for copula).
+        err_d2, mask_d2: arrays holding the D2 instances (the copula ranks read every mode of them).
+        rows_d2: (n2,) the D2 instances, as indices into ``err_d2``.
+    """
+    n1, n2 = scores_d1.shape[0], int(rows_d2.size)
     if method is Method.COPULA:
-        sorted_d1 = np.sort(best_mode_abs_err(err_d1, mask_d1), axis=0)
-        ranks = np.sort(copula_joint_ranks(sorted_d1, err_d2, mask_d2)) if n1 else np.zeros(n2, np.int64)
+        sorted_d1 = np.sort(scores_d1, axis=0)
+        ranks = np.sort(copula_joint_ranks(sorted_d1, err_d2, mask_d2, rows_d2)) if n1 else np.zeros(n2, np.int64)
         return _Prepared(method, n1, n2, n_steps, sorted_d1, ranks)
-    if method is Method.BONFERRONI:
-        scores = np.concatenate([best_mode_abs_err(err_d1, mask_d1), best_mode_abs_err(err_d2, mask_d2)])
-    else:
-        scores = np.concatenate([_min_over_modes_abs_err(err_d1, mask_d1), _min_over_modes_abs_err(err_d2, mask_d2)])
-    return _Prepared(method, n1, n2, n_steps, np.sort(scores, axis=0), np.zeros(0, np.int64))
+    assert scores_d2 is not None
+    return _Prepared(method, n1, n2, n_steps, np.sort(np.concatenate([scores_d1, scores_d2]), axis=0), np.zeros(0, np.int64))
+
+
+def _instance_scores(err_sd_m: np.ndarray, mode_mask: NDArrayBool, rows: NDArrayInt, method: Method) -> NDArrayFloat:
+    """(len(rows), T, 2) float64 score of each instance ``rows``: the best mode's |err| (copula, bonferroni) or
+    the minimum |err| over valid modes (paper). Computed block by block, each block upcast to float64, so the
+    values are those of the whole float64 array."""
+    n_steps = err_sd_m.shape[2]
+    out = np.empty((rows.size, n_steps, 2))
+    score = _min_over_modes_abs_err if method is Method.PAPER else best_mode_abs_err
+    for sl in _row_blocks(rows.size, int(np.prod(err_sd_m.shape[1:])), _SCORE_BLOCK_ELEMENTS):
+        out[sl] = score(np.asarray(err_sd_m[rows[sl]], dtype=np.float64), mode_mask[rows[sl]])
+    return out
 
 
 def _min_over_modes_abs_err(err_sd_m: NDArrayFloat, mode_mask: NDArrayBool) -> NDArrayFloat:
@@ -443,9 +531,9 @@ def _min_over_modes_abs_err(err_sd_m: NDArrayFloat, mode_mask: NDArrayBool) -> N
 def _check_pair(
     err_d1: Any, mask_d1: Any, err_d2: Any, mask_d2: Any
 ) -> tuple[NDArrayFloat, NDArrayBool, NDArrayFloat, NDArrayBool]:
-    e1 = np.asarray(err_d1, dtype=np.float64)
+    e1 = _float_errors(err_d1)
     m1 = np.asarray(mask_d1, dtype=bool)
-    e2 = np.asarray(err_d2, dtype=np.float64)
+    e2 = _float_errors(err_d2)
     m2 = np.asarray(mask_d2, dtype=bool)
     _check_err_mask(e1, m1, "err_d1")
     _check_err_mask(e2, m2, "err_d2")
@@ -521,8 +609,11 @@ def calibrate_scenarios(
     (``n_needed_for_rank``): instances of one agent are strongly dependent, so 100 instances of two agents
     are two observations, not 100, and their radius guarantees nothing.
 
+    The errors are never copied whole: float32 errors stay float32, and each block of D1 / D2 instances is
+    upcast to float64 where the scores are computed, so the radii equal those of the float64 array.
+
     Args:
-        err_sd_m: (N, K, T, 2) signed errors of all instances in Frenet metres.
+        err_sd_m: (N, K, T, 2) signed errors of all instances in Frenet metres, float32 or float64.
         mode_mask: (N, K) True where the mode exists.
         scenario: (N,) int codes into ``scenario_names``.
         scenario_names: Name of each code; must not contain ``"all"``.
@@ -548,7 +639,7 @@ def calibrate_scenarios(
         >>> [(name, iv.status.value, iv.n2, iv.fallback) for (name, _), iv in out.items()]
         [('all', 'ok', 200, False), ('normal_driving', 'ok', 195, False), ('lane_change', 'insufficient_data', 5, True)]
     """
-    err = np.asarray(err_sd_m, dtype=np.float64)
+    err = _float_errors(err_sd_m)
     mask = np.asarray(mode_mask, dtype=bool)
     codes = np.asarray(scenario)
     names = list(scenario_names)
@@ -570,7 +661,9 @@ def calibrate_scenarios(
         raise CalibrationError("d1_idx and d2_idx overlap; D1 and D2 must be disjoint")
     if not alpha_list:
         raise CalibrationError("alphas is empty")
-    e1, m1, e2, m2 = _check_pair(err[d1], mask[d1], err[d2], mask[d2])
+    _check_err_mask(err, mask, "err_d1", rows=d1)
+    _check_err_mask(err, mask, "err_d2", rows=d2)
+    n_steps = err.shape[2]
 
     if units is not None and np.shape(units) != (n_all,):
         raise CalibrationError(f"units: expected ({n_all},) unit ids, got shape {np.shape(units)}")
@@ -585,7 +678,10 @@ def calibrate_scenarios(
         return int(np.unique(sel).size)
 
     out: dict[tuple[str, float], Interval] = {}
-    pooled = _prepare(e1, m1, e2, m2, method)
+    # Per-instance scores once (O(n T) floats); a scenario's calibration takes its rows of them.
+    scores_d1 = _instance_scores(err, mask, d1, method)
+    scores_d2 = None if method is Method.COPULA else _instance_scores(err, mask, d2, method)
+    pooled = _prepare_scores(method, n_steps, scores_d1, scores_d2, err, mask, d2)
     pooled_units = n_units(None)
     pooled_by_alpha = {a: _require_units(pooled.interval(a), pooled_units, method) for a in alpha_list}
     for a in alpha_list:
@@ -593,7 +689,9 @@ def calibrate_scenarios(
     c1, c2 = codes[d1], codes[d2]
     for code, name in enumerate(names):
         s1, s2 = c1 == code, c2 == code
-        prep = _prepare(e1[s1], m1[s1], e2[s2], m2[s2], method)
+        prep = _prepare_scores(
+            method, n_steps, scores_d1[s1], None if scores_d2 is None else scores_d2[s2], err, mask, d2[s2]
+        )
         own_units = n_units(code)
         for a in alpha_list:
             iv = _require_units(prep.interval(a), own_units, method)

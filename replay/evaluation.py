@@ -8,17 +8,23 @@ Pure functions: the pipeline loads the arrays (from the aligned tables) and pass
   classes with too little data.
 * Metrics on held-out instances: joint coverage, mean box area, union area, and AV2 point metrics.
 * Reliability per class and alpha on the calibration data: MAE x_t against half-width q_t.
+
+Memory: the instance arrays stay float32, as stored, and are never copied whole. The held-out and
+calibration sides are row indices into them; each stage gathers blocks of rows (a few thousand instances)
+and upcasts only those to float64 where it computes, so every number is the one of the float64 arrays.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from replay import metrics
-from replay.conformal import CalibrationSet, CalibrationStatus, Interval, Method, SplitKeys, calibrate_scenarios
+from replay.conformal import (
+    CalibrationSet, CalibrationStatus, Interval, Method, SplitKeys, best_mode_abs_err, calibrate_scenarios,
+)
 from replay.errors import CalibrationError
 from replay.model import POOLED_LABEL, SCENARIO_LABELS
 from replay.reliability import DEFAULT_FAMILIES, Family, Reliability, RiskConfig, discriminate, family_for
@@ -26,6 +32,8 @@ from replay.splits import Split, split_groups
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 ALL_LABELS = (*SCENARIO_LABELS, POOLED_LABEL)
+BLOCK_ELEMENTS = 1 << 21
+"""Array elements per block of instances gathered at once (about 16 MB once upcast to float64)."""
 
 
 @dataclass(frozen=True)
@@ -42,6 +50,9 @@ class CalibrationConfig:
 @dataclass(frozen=True)
 class Instances:
     """Complete instances of one predictor, as arrays.
+
+    The float arrays are float32 as :func:`replay.pipeline.load_instances` reads them from the aligned
+    tables (float64 is accepted too); the functions here upcast the blocks they compute on.
 
     Attributes:
         err_sd_m: (N, K, T, 2) signed Frenet errors.
@@ -123,45 +134,98 @@ def _select(sc: NDArrayInt, label: str) -> NDArrayBool:
     return np.ones(sc.shape, bool) if label == POOLED_LABEL else sc == SCENARIO_LABELS.index(label)
 
 
-def measure(test: Instances, calibration: CalibrationSet) -> dict[tuple[str, float], IntervalMetrics]:
-    """Joint coverage and areas per (scenario, alpha) on held-out instances."""
+def _rows(inst: Instances, rows: NDArrayInt | None) -> NDArrayInt:
+    """The instances a stage reads: ``rows`` (indices into ``inst``), or all of them."""
+    return np.arange(inst.n, dtype=np.int64) if rows is None else np.asarray(rows, dtype=np.int64)
+
+
+def _per_instance(inst: Instances) -> int:
+    """Elements of one instance's (K, T, 2) array."""
+    return int(np.prod(inst.err_sd_m.shape[1:]))
+
+
+def _blocks(rows: NDArrayInt, size: int) -> Iterator[tuple[slice, NDArrayInt]]:
+    """Consecutive blocks of ``rows``: (their positions in ``rows``, the rows)."""
+    for start in range(0, rows.size, size):
+        sl = slice(start, min(start + size, rows.size))
+        yield sl, rows[sl]
+
+
+def measure(
+    test: Instances, calibration: CalibrationSet, rows: NDArrayInt | None = None
+) -> dict[tuple[str, float], IntervalMetrics]:
+    """Joint coverage and areas per (scenario, alpha) on held-out instances.
+
+    Per-instance coverage and union areas are computed on blocks of instances (upcast to float64 there, in
+    blocks that :func:`replay.metrics.union_block_instances` lines up with the union's own row blocks), then
+    averaged per scenario, so the result equals that of one float64 pass over ``test``.
+
+    Args:
+        test: the instances (float32 or float64 arrays).
+        calibration: the radii per (scenario, alpha).
+        rows: the held-out instances, as indices into ``test`` (None: all of them), in the averaging order.
+
+    Returns:
+        ``{(scenario, alpha): IntervalMetrics}`` for every label of ``ALL_LABELS`` and alpha.
+    """
+    rows = _rows(test, rows)
+    sc = test.scenario[rows]
+    n_steps = test.err_sd_m.shape[2]
+    size = metrics.union_block_instances(n_steps, BLOCK_ELEMENTS // max(1, _per_instance(test)))
     out = {}
     for label in ALL_LABELS:
-        sel = _select(test.scenario, label)
-        err, mask, pred = test.err_sd_m[sel], test.mode_mask[sel], test.pred_sd_m[sel]
-        for alpha in calibration.alphas:
-            iv = calibration.interval(label, alpha)
-            covered = metrics.joint_covered(err, mask, iv.q_s_m, iv.q_d_m) if sel.any() else np.zeros(0, bool)
-            finite = iv.is_finite
-            union = metrics.union_area_m2(pred, mask, iv.q_s_m, iv.q_d_m) if (sel.any() and finite) else np.full(int(sel.sum()), np.inf)
+        idx = rows[_select(sc, label)]
+        ivs = [calibration.interval(label, alpha) for alpha in calibration.alphas]
+        covered = np.zeros((len(ivs), idx.size), dtype=bool)
+        union = np.full((len(ivs), idx.size), np.inf)
+        for sl, block in _blocks(idx, size):
+            err, mask, pred = test.err_sd_m[block], test.mode_mask[block], test.pred_sd_m[block]
+            for j, iv in enumerate(ivs):
+                covered[j, sl] = metrics.joint_covered(err, mask, iv.q_s_m, iv.q_d_m)
+                if iv.is_finite:
+                    union[j, sl] = metrics.union_area_m2(pred, mask, iv.q_s_m, iv.q_d_m)
+        for j, (alpha, iv) in enumerate(zip(calibration.alphas, ivs)):
             out[(label, alpha)] = IntervalMetrics(
-                n_test=int(sel.sum()),
-                joint_coverage=_mean(covered.astype(float)),
+                n_test=int(idx.size),
+                joint_coverage=_mean(covered[j].astype(float)),
                 mean_box_area_m2=metrics.mean_box_area_m2(iv.q_s_m, iv.q_d_m),
-                union_area_m2=_mean(union) if finite else float("inf"),
+                union_area_m2=_mean(union[j]) if iv.is_finite else float("inf"),
                 status=iv.status.value,
                 fallback=iv.fallback,
             )
     return out
 
 
-def point_metrics(test: Instances) -> dict[str, PointMetrics]:
-    """minADE, minFDE, miss rate and brier-minFDE per scenario, on held-out instances (map frame)."""
+def point_metrics(test: Instances, rows: NDArrayInt | None = None) -> dict[str, PointMetrics]:
+    """minADE, minFDE, miss rate and brier-minFDE per scenario, on held-out instances (map frame).
+
+    Per-instance values come block by block (each block's slices upcast to float64), then are averaged per
+    scenario: the result equals that of one float64 pass.
+
+    Args:
+        test: the instances (float32 or float64 arrays).
+        rows: the held-out instances, as indices into ``test`` (None: all of them), in the averaging order.
+
+    Returns:
+        ``{scenario: PointMetrics}`` for every label of ``ALL_LABELS``.
+    """
+    rows = _rows(test, rows)
+    sc = test.scenario[rows]
+    values = np.empty((4, rows.size))  # minADE, minFDE, miss, brier-minFDE per instance
+    for sl, block in _blocks(rows, max(1, BLOCK_ELEMENTS // max(1, _per_instance(test)))):
+        p, g, m, pr = test.pred_xy_m[block], test.gt_xy_m[block], test.mode_mask[block], test.mode_prob[block]
+        values[0, sl] = metrics.min_ade_m(p, g, m)
+        values[1, sl] = metrics.min_fde_m(p, g, m)
+        values[2, sl] = metrics.miss_rate(p, g, m)
+        values[3, sl] = metrics.brier_min_fde(p, g, pr, m)
     out = {}
     for label in ALL_LABELS:
-        sel = _select(test.scenario, label)
-        p, g, m, pr = test.pred_xy_m[sel], test.gt_xy_m[sel], test.mode_mask[sel], test.mode_prob[sel]
+        sel = _select(sc, label)
         n = int(sel.sum())
         if n == 0:
             out[label] = PointMetrics(0, *(float("nan"),) * 4)
             continue
-        out[label] = PointMetrics(
-            n=n,
-            min_ade_m=_mean(metrics.min_ade_m(p, g, m)),
-            min_fde_m=_mean(metrics.min_fde_m(p, g, m)),
-            miss_rate=_mean(metrics.miss_rate(p, g, m).astype(float)),
-            brier_min_fde=_mean(metrics.brier_min_fde(p, g, pr, m)),
-        )
+        out[label] = PointMetrics(n, *(_mean(v[sel]) for v in values))
     return out
 
 
@@ -170,15 +234,35 @@ def reliability_by_scenario(
     calibration: CalibrationSet,
     risk_cfg: RiskConfig,
     families: Mapping[str, Family] = DEFAULT_FAMILIES,
+    rows: NDArrayInt | None = None,
 ) -> tuple[dict[str, NDArrayFloat], dict[tuple[str, float], Reliability], dict[tuple[str, float], Reliability]]:
-    """Per scenario, the best-mode MAE on calibration data, and the discriminator per alpha (fitted and raw)."""
+    """Per scenario, the best-mode MAE on calibration data, and the discriminator per alpha (fitted and raw).
+
+    The best mode's |err| of each instance, (n, T, 2) float64, is computed block by block; a scenario's MAE is
+    the mean of its rows, as :func:`replay.metrics.best_mode_mae` of the float64 arrays gives it.
+
+    Args:
+        cal: the instances (float32 or float64 arrays).
+        calibration: the radii per (scenario, alpha).
+        risk_cfg: the discriminator's risk parameters.
+        families: reliability-model family per scenario.
+        rows: the calibration instances, as indices into ``cal`` (None: all of them).
+
+    Returns:
+        The MAE (T, 2) per scenario, and the fitted and raw :class:`Reliability` per (scenario, alpha).
+    """
+    rows = _rows(cal, rows)
+    sc = cal.scenario[rows]
+    t = cal.err_sd_m.shape[2]
+    best = np.empty((rows.size, t, 2))
+    for sl, block in _blocks(rows, max(1, BLOCK_ELEMENTS // max(1, _per_instance(cal)))):
+        best[sl] = best_mode_abs_err(cal.err_sd_m[block], cal.mode_mask[block])
     mae: dict[str, NDArrayFloat] = {}
     fitted: dict[tuple[str, float], Reliability] = {}
     raw: dict[tuple[str, float], Reliability] = {}
     for label in ALL_LABELS:
-        sel = _select(cal.scenario, label)
-        t = cal.err_sd_m.shape[2]
-        mae[label] = metrics.best_mode_mae(cal.err_sd_m[sel], cal.mode_mask[sel]) if sel.any() else np.full((t, 2), np.nan)
+        sel = _select(sc, label)
+        mae[label] = best[sel].mean(axis=0) if sel.any() else np.full((t, 2), np.nan)
         for alpha in calibration.alphas:
             iv = calibration.interval(label, alpha)
             q = np.stack([iv.q_s_m, iv.q_d_m], axis=1)
@@ -246,18 +330,20 @@ def evaluate(
             },
             split=SplitKeys(groups(split.d1_idx), groups(split.d2_idx), groups(split.test_idx)),
         )
-    test = inst.take(split.test_idx)
-    cal = inst.take(split.cal_idx) if split.cal_idx.size else inst
-    mae, fitted, raw = reliability_by_scenario(cal, calibration, risk_cfg, families)
+    # The sides are row indices into inst: no copy of its arrays.
+    cal_idx = split.cal_idx
+    mae, fitted, raw = reliability_by_scenario(
+        inst, calibration, risk_cfg, families, rows=cal_idx if cal_idx.size else None
+    )
     return Evaluation(
         predictor=predictor,
         step_s=step_s,
         calibration=calibration,
         applied=saved is not None,
         split=split,
-        test_scenario=test.scenario,
-        intervals=measure(test, calibration),
-        points=point_metrics(test),
+        test_scenario=inst.scenario[split.test_idx],
+        intervals=measure(inst, calibration, rows=split.test_idx),
+        points=point_metrics(inst, rows=split.test_idx),
         mae_sd_m=mae,
         reliability=fitted,
         reliability_raw=raw,

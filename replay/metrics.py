@@ -14,6 +14,8 @@ mode with the smallest FDE and reports all four metrics for it. We do the same.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from replay.conformal import best_mode_abs_err, best_mode_index
@@ -30,12 +32,23 @@ __all__ = [
     "min_fde_mode_index",
     "miss_rate",
     "union_area_m2",
+    "union_block_instances",
 ]
 
 MISS_THRESHOLD_M = 2.0
 """AV2 miss threshold on the final displacement (av2-api ``compute_is_missed_prediction``)."""
 
 _UNION_CHUNK = 16384  # (instance, step) rows per block in union_area_m2, bounds memory to tens of MB
+
+
+def _floats(x: object) -> np.ndarray:
+    """``x`` as an array: float32 and float64 as they are (no copy), anything else as float64.
+
+    Callers compare float32 values against float64 radii (numpy promotes, exactly) or upcast the small
+    slices they compute on, so float32 inputs give the float64 path's results.
+    """
+    a = np.asarray(x)
+    return a if a.dtype in (np.float32, np.float64) else np.asarray(a, dtype=np.float64)
 
 
 def _check_radii(
@@ -61,7 +74,8 @@ def joint_covered(
     calibrated by ``Method.COPULA`` and ``Method.BONFERRONI``, and the paper's reported coverage.
 
     Args:
-        err_sd_m: (N, K, T, 2) signed errors pred - gt in Frenet metres; NaN for absent modes.
+        err_sd_m: (N, K, T, 2) signed errors pred - gt in Frenet metres (float32 or float64); NaN for absent
+            modes. float32 is compared with the float64 radii exactly, without a float64 copy.
         mode_mask: (N, K) True where the mode exists.
         q_s_m: (T,) longitudinal half-widths in metres (may be +inf).
         q_d_m: (T,) lateral half-widths in metres (may be +inf).
@@ -76,7 +90,7 @@ def joint_covered(
         >>> joint_covered(err, np.array([[True, False]]), np.array([1.0, 1.0]), np.array([1.0, 1.0])).tolist()
         [False]
     """
-    err = np.asarray(err_sd_m, dtype=np.float64)
+    err = _floats(err_sd_m)
     mask = np.asarray(mode_mask, dtype=bool)
     if err.ndim != 4 or err.shape[-1] != 2 or mask.shape != err.shape[:2]:
         raise ValueError(f"expected err_sd_m (N, K, T, 2) and mode_mask (N, K), got {err.shape} and {mask.shape}")
@@ -114,6 +128,11 @@ def union_area_m2(
     row (box edges are grid lines, so a box covers a grid cell entirely or not at all). The covered test is
     one batched matrix product, so there is no Python loop over instances, steps or modes.
 
+    Rows are processed in blocks of ``_UNION_CHUNK`` (instance, step) rows, each block's instances upcast to
+    float64 on their own, so memory is bounded by a block whatever N and the input's dtype (float32 or
+    float64; the result is the float64 one). Calls over consecutive slices of ``union_block_instances``
+    instances give the same values as one call over all of them.
+
     Args:
         pred_sd_m: (N, K, T, 2) predicted modes in Frenet metres; absent modes may be NaN.
         mode_mask: (N, K) True where the mode exists.
@@ -130,7 +149,7 @@ def union_area_m2(
         >>> union_area_m2(pred, np.array([[True, True]]), np.array([1.0]), np.array([0.5])).tolist()
         [3.0]
     """
-    pred = np.asarray(pred_sd_m, dtype=np.float64)
+    pred = _floats(pred_sd_m)
     mask = np.asarray(mode_mask, dtype=bool)
     if pred.ndim != 4 or pred.shape[-1] != 2 or mask.shape != pred.shape[:2]:
         raise ValueError(f"expected pred_sd_m (N, K, T, 2) and mode_mask (N, K), got {pred.shape} and {mask.shape}")
@@ -138,36 +157,59 @@ def union_area_m2(
         raise ValueError("every instance needs at least one valid mode")
     n, k, n_steps, _ = pred.shape
     qs, qd = _check_radii(q_s_m, q_d_m, n_steps)
-    if not np.isfinite(pred[mask]).all():
+    if not (np.isfinite(pred) | ~mask[:, :, None, None]).all():
         raise ValueError("pred_sd_m has non-finite values in a valid mode")
-
-    # Absent modes take the coordinates of a valid one: they only add zero-width strips and are
-    # excluded from covering by the mask.
-    first_valid = np.argmax(mask, axis=1)
-    fill = np.take_along_axis(pred, first_valid[:, None, None, None], axis=1)
-    pred = np.where(mask[:, :, None, None], pred, fill)
     finite_t = np.isfinite(qs) & np.isfinite(qd)
     qs_f = np.where(finite_t, qs, 0.0)
     qd_f = np.where(finite_t, qd, 0.0)
 
-    # Rows are (instance, step) pairs.
-    rows_sd = pred.transpose(0, 2, 1, 3).reshape(n * n_steps, k, 2)
-    rows_mask = np.repeat(mask, n_steps, axis=0)
-    rows_qs = np.tile(qs_f, n)
-    rows_qd = np.tile(qd_f, n)
+    # Rows are (instance, step) pairs, in blocks of _UNION_CHUNK rows; a block's rows come from the
+    # instances i0..i1-1 (a block may start or end inside an instance).
     area = np.empty(n * n_steps)
     for start in range(0, n * n_steps, _UNION_CHUNK):  # blocks of rows bound memory, not a per-row loop
-        sl = slice(start, start + _UNION_CHUNK)
-        active_s, width_s = _strips(rows_sd[sl, :, 0], rows_qs[sl])
-        active_d, width_d = _strips(rows_sd[sl, :, 1], rows_qd[sl])
-        m = rows_mask[sl, :, None]
+        stop = min(start + _UNION_CHUNK, n * n_steps)
+        i0, i1 = start // n_steps, -(-stop // n_steps)
+        p, mk = np.asarray(pred[i0:i1], dtype=np.float64), mask[i0:i1]
+        # Absent modes take the coordinates of a valid one: they only add zero-width strips and are
+        # excluded from covering by the mask.
+        fill = np.take_along_axis(p, np.argmax(mk, axis=1)[:, None, None, None], axis=1)
+        p = np.where(mk[:, :, None, None], p, fill)
+        sl = slice(start - i0 * n_steps, stop - i0 * n_steps)
+        rows_sd = p.transpose(0, 2, 1, 3).reshape(-1, k, 2)[sl]
+        rows_mask = np.repeat(mk, n_steps, axis=0)[sl]
+        rows_qs = np.tile(qs_f, i1 - i0)[sl]
+        rows_qd = np.tile(qd_f, i1 - i0)[sl]
+        active_s, width_s = _strips(rows_sd[:, :, 0], rows_qs)
+        active_d, width_d = _strips(rows_sd[:, :, 1], rows_qd)
+        m = rows_mask[:, :, None]
         active_s = (active_s & m).astype(np.float64)
         active_d = (active_d & m).astype(np.float64)
         covered = np.matmul(active_s.transpose(0, 2, 1), active_d) > 0  # (B, 2K-1, 2K-1)
-        area[sl] = np.einsum("bi,bij,bj->b", width_s, covered, width_d)
+        area[start:stop] = np.einsum("bi,bij,bj->b", width_s, covered, width_d)
     area = area.reshape(n, n_steps)
     area[:, ~finite_t] = np.inf
     return area.mean(axis=1)
+
+
+def union_block_instances(n_steps: int, max_instances: int) -> int:
+    """Instances per call of :func:`union_area_m2` such that calls over consecutive blocks of this many
+    instances (the last one shorter) cut the (instance, step) rows exactly where one call over all of them
+    does, so the areas are the same to the last bit.
+
+    Args:
+        n_steps: T.
+        max_instances: the block size wanted at most (it is rounded down to a multiple of the unit, and is
+            at least one unit: ``_UNION_CHUNK / gcd(T, _UNION_CHUNK)`` instances).
+
+    Returns:
+        The block size in instances.
+
+    Examples:
+        >>> union_block_instances(80, 2500), union_block_instances(80, 10), union_block_instances(30, 10)
+        (2048, 1024, 8192)
+    """
+    unit = _UNION_CHUNK // math.gcd(int(n_steps), _UNION_CHUNK)
+    return unit * max(1, int(max_instances) // unit)
 
 
 def _strips(center: NDArrayFloat, half_width: NDArrayFloat) -> tuple[NDArrayBool, NDArrayFloat]:
@@ -197,7 +239,9 @@ def _strips(center: NDArrayFloat, half_width: NDArrayFloat) -> tuple[NDArrayBool
 def _check_xy(
     pred_xy_m: NDArrayFloat, gt_xy_m: NDArrayFloat, mode_mask: NDArrayBool
 ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayBool]:
-    pred = np.asarray(pred_xy_m, dtype=np.float64)
+    """Checked (pred, gt, mask): pred as given if float32 or float64 (callers upcast the slices they use, so
+    float32 gives the float64 results), gt as float64 ((N, T, 2): K times smaller than pred)."""
+    pred = _floats(pred_xy_m)
     gt = np.asarray(gt_xy_m, dtype=np.float64)
     mask = np.asarray(mode_mask, dtype=bool)
     if pred.ndim != 4 or pred.shape[-1] != 2:
@@ -228,7 +272,7 @@ def min_fde_mode_index(pred_xy_m: NDArrayFloat, gt_xy_m: NDArrayFloat, mode_mask
         (N,) int64 mode index.
     """
     pred, gt, mask = _check_xy(pred_xy_m, gt_xy_m, mode_mask)
-    fde = np.linalg.norm(pred[:, :, -1] - gt[:, None, -1], axis=-1)
+    fde = np.linalg.norm(np.asarray(pred[:, :, -1], dtype=np.float64) - gt[:, None, -1], axis=-1)
     return np.argmin(np.where(mask, fde, np.inf), axis=1).astype(np.int64)
 
 
@@ -245,7 +289,7 @@ def min_fde_m(pred_xy_m: NDArrayFloat, gt_xy_m: NDArrayFloat, mode_mask: NDArray
     """
     pred, gt, _ = _check_xy(pred_xy_m, gt_xy_m, mode_mask)
     best = min_fde_mode_index(pred, gt, mode_mask)
-    final = pred[np.arange(pred.shape[0]), best, -1]
+    final = np.asarray(pred[np.arange(pred.shape[0]), best, -1], dtype=np.float64)
     return np.linalg.norm(final - gt[:, -1], axis=-1)
 
 
@@ -271,7 +315,7 @@ def min_ade_m(pred_xy_m: NDArrayFloat, gt_xy_m: NDArrayFloat, mode_mask: NDArray
     """
     pred, gt, _ = _check_xy(pred_xy_m, gt_xy_m, mode_mask)
     best = min_fde_mode_index(pred, gt, mode_mask)
-    disp = np.linalg.norm(pred[np.arange(pred.shape[0]), best] - gt, axis=-1)  # (N, T)
+    disp = np.linalg.norm(np.asarray(pred[np.arange(pred.shape[0]), best], dtype=np.float64) - gt, axis=-1)  # (N, T)
     return disp.mean(axis=1)
 
 

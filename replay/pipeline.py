@@ -14,15 +14,14 @@ from collections import defaultdict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from replay import frenet
 from replay.align import align
 from replay.config import ReadConfig
-from replay.conformal import CalibrationFile
-from replay.evaluation import CalibrationConfig, Evaluation, Instances, evaluate
-from replay.io.aligned_store import AlignedWriter, StoreMeta, assemble_parts, read_columns, store_parts
+from replay.io.aligned_store import AlignedWriter, StoreMeta, assemble_parts, store_parts
 from replay.io.log import LogContents, iter_prediction_batches, plan_time_shards, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
 from replay.io.prefetch import prefetched
@@ -30,8 +29,12 @@ from replay.model import (
     SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, ScenarioClass, ScenarioTags, Tracks,
 )
 from replay.parallel import can_fork, default_workers, run_jobs
-from replay.reliability import DEFAULT_FAMILIES, Family, RiskConfig
 from replay.scenarios import ScenarioMap, classes_from_map, classes_from_tags
+
+if TYPE_CHECKING:  # the calibration stages (and scipy) are imported when they run, not by the streaming pass
+    from replay.conformal import CalibrationFile
+    from replay.evaluation import CalibrationConfig, Evaluation, Instances
+    from replay.reliability import Family, RiskConfig
 
 
 _KINDS = ("complete", "partial", "no_future", "dropped_nonfinite")
@@ -358,22 +361,35 @@ INSTANCE_COLUMNS = ("err_sd_m", "pred_sd_m", "mode_mask", "mode_prob", "pred_xy_
 
 
 def load_instances(store: Path, group_prefix: str | None = None) -> Instances:
-    """The complete instances of one stored table, as float64 arrays.
+    """The complete instances of one stored table, in the stored float32 (coordinates, errors, probabilities).
+
+    The stored values are float32, so float64 copies would hold the same numbers at twice the memory: the
+    evaluation upcasts the blocks it computes on (see :mod:`replay.evaluation`). The columns are filled
+    batch by batch (:func:`replay.io.aligned_store.read_complete`), so loading peaks at the result plus
+    one batch.
 
     Args:
         store: an aligned table written by :func:`run_alignment`.
         group_prefix: if given, every instance's split group is this string (a log id: split by log);
             otherwise the group is the agent id (split by agent within the log).
+
+    Returns:
+        The instances: float32 ``err_sd_m``, ``pred_sd_m``, ``mode_prob``, ``pred_xy_m``, ``gt_xy_m``; bool
+        ``mode_mask``; int64 ``scenario`` and ``t0_ns``; str ``group``.
     """
-    cols = read_columns(store, INSTANCE_COLUMNS)
+    from replay.evaluation import Instances
+    from replay.io.aligned_store import read_complete
+
+    cols = read_complete(store, INSTANCE_COLUMNS)
     group = cols["agent_id"] if group_prefix is None else np.full(cols["agent_id"].shape, group_prefix)
+    f32 = lambda name: cols[name].astype(np.float32, copy=False)  # noqa: E731
     return Instances(
-        err_sd_m=cols["err_sd_m"].astype(np.float64),
-        pred_sd_m=cols["pred_sd_m"].astype(np.float64),
-        mode_mask=cols["mode_mask"].astype(bool),
-        mode_prob=cols["mode_prob"].astype(np.float64),
-        pred_xy_m=cols["pred_xy_m"].astype(np.float64),
-        gt_xy_m=cols["gt_xy_m"].astype(np.float64),
+        err_sd_m=f32("err_sd_m"),
+        pred_sd_m=f32("pred_sd_m"),
+        mode_mask=cols["mode_mask"].astype(bool, copy=False),
+        mode_prob=f32("mode_prob"),
+        pred_xy_m=f32("pred_xy_m"),
+        gt_xy_m=f32("gt_xy_m"),
         scenario=cols["scenario"].astype(np.int64),
         group=group.astype(str),
         t0_ns=cols["t0_ns"].astype(np.int64),
@@ -381,7 +397,11 @@ def load_instances(store: Path, group_prefix: str | None = None) -> Instances:
 
 
 def concat_instances(parts: list[Instances]) -> Instances:
-    """Instances of several logs, in order."""
+    """Instances of several logs, in order (one part is returned as it is, not copied)."""
+    from replay.evaluation import Instances
+
+    if len(parts) == 1:
+        return parts[0]
     names = Instances.__dataclass_fields__
     return Instances(*(np.concatenate([getattr(p, f) for p in parts]) for f in names))
 
@@ -402,7 +422,7 @@ def run(
     cal_cfg: CalibrationConfig,
     risk_cfg: RiskConfig,
     saved: CalibrationFile | None = None,
-    families: Mapping[str, Family] = DEFAULT_FAMILIES,
+    families: Mapping[str, Family] | None = None,
     work_dir: Path | None = None,
     progress: Callable[[int], None] | None = None,
     on_aligned: Callable[[AlignmentResult], None] | None = None,
@@ -410,8 +430,13 @@ def run(
     """The main job up to the discriminator: align, calibrate (or apply ``saved``), measure, discriminate.
 
     ``on_aligned`` sees the alignment before calibration starts (the CLI prints its warnings there, so a
-    salvaged or partial log says so even when calibration then fails).
+    salvaged or partial log says so even when calibration then fails). ``families``: the reliability-model
+    family per scenario (None: :data:`replay.reliability.DEFAULT_FAMILIES`).
     """
+    from replay.evaluation import evaluate
+    from replay.reliability import DEFAULT_FAMILIES
+
+    families = DEFAULT_FAMILIES if families is None else families
     alignment = run_alignment(path, read_cfg, work_dir=work_dir, progress=progress)
     if on_aligned is not None:
         on_aligned(alignment)
@@ -434,23 +459,33 @@ def calibrate_logs(
     cal_cfg: CalibrationConfig,
     risk_cfg: RiskConfig,
     work_dir: Path,
-    families: Mapping[str, Family] = DEFAULT_FAMILIES,
+    families: Mapping[str, Family] | None = None,
 ) -> tuple[CalibrationFile, dict[str, Evaluation]]:
-    """Calibrate on several logs, split by log (one log: by agent)."""
-    per_predictor: dict[str, list[Instances]] = defaultdict(list)
+    """Calibrate on several logs, split by log (one log: by agent).
+
+    Every log is aligned first (its tables stay in ``work_dir``); then one predictor at a time loads its
+    instances from every log, so only one predictor's instances are in memory at once.
+    """
+    from replay.conformal import CalibrationFile
+    from replay.evaluation import evaluate
+    from replay.reliability import DEFAULT_FAMILIES
+
+    families = DEFAULT_FAMILIES if families is None else families
+    per_predictor: dict[str, list[tuple[Path, str | None]]] = defaultdict(list)
     step: dict[str, float] = {}
     for i, path in enumerate(paths):
         sub = work_dir / f"log{i}"
         sub.mkdir(parents=True, exist_ok=True)
         alignment = run_alignment(path, read_cfg, work_dir=sub)
         for key, store in alignment.stores.items():
-            per_predictor[key].append(load_instances(store, group_prefix=None if len(paths) == 1 else f"{i}:{path.name}"))
+            per_predictor[key].append((store, None if len(paths) == 1 else f"{i}:{path.name}"))
             step[key] = alignment.metas[key].step_s
-    evaluations = {
-        key: evaluate(
-            key, step[key], concat_instances(parts), cal_cfg, risk_cfg, families,
+    evaluations = {}
+    for key, stores in per_predictor.items():
+        inst = concat_instances([load_instances(store, group_prefix=prefix) for store, prefix in stores])
+        evaluations[key] = evaluate(
+            key, step[key], inst, cal_cfg, risk_cfg, families,
             provenance={"split_unit": "agent" if len(paths) == 1 else "log", "logs": [p.name for p in paths]},
         )
-        for key, parts in per_predictor.items()
-    }
+        del inst
     return CalibrationFile({k: e.calibration for k, e in evaluations.items()}), evaluations

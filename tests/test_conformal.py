@@ -741,3 +741,62 @@ def test_load_rejects_bad_files(tmp_path, content, error, match):
         path.write_bytes(content)
     with pytest.raises(error, match=match):
         load_calibration(path)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# float32 errors and row indices (the evaluation passes the stored float32 and D1 / D2 as indices)
+# ----------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", list(Method))
+def test_calibrate_scenarios_on_float32_equals_float64_in_any_block_size(method, monkeypatch):
+    import replay.conformal as conformal
+
+    err, mask = synthetic_errors(np.random.default_rng(21), 600, n_modes=4, n_steps=6)
+    err32 = err.astype(np.float32)
+    scenario = np.random.default_rng(22).integers(0, 3, 600)
+    scenario[:590][scenario[:590] == 2] = 0  # ten instances of class 2: it falls back to the pooled radii
+    units = np.arange(600) % 97
+    d1, d2 = np.arange(0, 500, 2), np.arange(1, 500, 2)
+    args = (mask, scenario, ["a", "b", "c"], d1, d2, [0.2, 0.1], method)
+    ref = calibrate_scenarios(err32.astype(np.float64), *args, units=units)
+    assert calibrate_scenarios(err32, *args, units=units) == ref
+    monkeypatch.setattr(conformal, "_SCORE_BLOCK_ELEMENTS", 5 * 4 * 6 * 2)  # blocks of 5 instances
+    monkeypatch.setattr(conformal, "_RANK_BLOCK_ELEMENTS", 3 * 4 * 6 * 2)  # ranks in blocks of 3
+    assert calibrate_scenarios(err32, *args, units=units) == ref
+    assert ref[("all", 0.1)].status is CalibrationStatus.OK and ref[("c", 0.1)].fallback
+
+
+def test_count_leq_sorted_equals_the_stacked_count():
+    from replay.conformal import _count_leq, _count_leq_sorted
+
+    rng = np.random.default_rng(5)
+    ref = np.sort(np.round(rng.random((40, 6)), 1), axis=0)  # ties within columns
+    queries = np.round(rng.random((30, 6)) * 1.2 - 0.1, 1)  # ties with the references, below and above them
+    queries[3, 2] = np.nan
+    got = _count_leq_sorted(np.ascontiguousarray(ref.T), queries)
+    np.testing.assert_array_equal(got, _count_leq(ref, queries))
+    assert got[3, 2] == 40 and got.min() == 0 and got.max() == 40
+
+
+def test_copula_joint_ranks_of_rows_equal_those_of_the_gathered_rows():
+    from replay.conformal import best_mode_abs_err, copula_joint_ranks
+
+    err, mask = synthetic_errors(np.random.default_rng(8), 300, n_steps=4)
+    sorted_d1 = np.sort(best_mode_abs_err(err[:100], mask[:100]), axis=0)
+    rows = np.arange(100, 300, 3)
+    got = copula_joint_ranks(sorted_d1, err.astype(np.float32), mask, rows=rows)
+    np.testing.assert_array_equal(got, copula_joint_ranks(sorted_d1, err[rows], mask[rows]))
+    assert got.min() >= 0 and got.max() <= 100 and np.unique(got).size > 10
+
+
+def test_bad_rows_are_named_by_their_position_in_d1_or_d2():
+    err = np.zeros((10, 1, 2, 2), dtype=np.float32)
+    err[7, 0, 1, 0] = np.nan  # the third D2 instance
+    args = (np.ones((10, 1), bool), np.zeros(10, np.int64), ["a"], np.arange(5), np.arange(5, 10), [0.5], Method.COPULA)
+    with pytest.raises(CalibrationError, match=r"err_d2: 1 instance\(s\) have non-finite errors in a valid mode \(first index 2\)"):
+        calibrate_scenarios(err, *args)
+    mask = np.ones((10, 1), bool)
+    mask[[1, 3]] = False
+    with pytest.raises(CalibrationError, match=r"err_d1: 2 instance\(s\) have no valid mode \(first index 1\)"):
+        calibrate_scenarios(np.zeros((10, 1, 2, 2)), mask, *args[1:])

@@ -651,3 +651,83 @@ def test_demo_log(tmp_path: Path) -> None:
     if rerun.exists():
         proc = subprocess.run([str(rerun), "mcap", "check", str(out)], capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def _iter_frames_reference(batches):
+    """The regrouping as first written: the whole next batch joined to the carried frame."""
+    carry = None
+    for b in batches:
+        if b.n == 0:
+            continue
+        lt, t0 = b.log_time_ns, b.t0_ns
+        if b.n > 1 and np.any((lt[1:] < lt[:-1]) | ((lt[1:] == lt[:-1]) & (t0[1:] < t0[:-1]))):
+            b = ma._take(b, np.lexsort((t0, lt)))
+            lt, t0 = b.log_time_ns, b.t0_ns
+        if carry is not None:
+            if carry.log_time_ns[0] == lt[0] and carry.t0_ns[0] == t0[0]:
+                b = ma._concat(carry, b)
+                lt, t0 = b.log_time_ns, b.t0_ns
+            else:
+                yield carry
+            carry = None
+        cuts = (np.flatnonzero((lt[1:] != lt[:-1]) | (t0[1:] != t0[:-1])) + 1).tolist()
+        bounds = [0, *cuts, b.n]
+        for s, e in zip(bounds[:-2], bounds[1:-1]):
+            yield ma._take(b, slice(s, e))
+        carry = ma._take(b, slice(bounds[-2], bounds[-1]))
+    if carry is not None:
+        yield carry
+
+
+@pytest.mark.parametrize("batch_size", [1, 5, 64])
+@pytest.mark.parametrize("reverse", [False, True], ids=["sorted", "reversed-batches"])
+def test_frames_equal_the_reference_regrouping(annotated: dict, batch_size: int, reverse: bool) -> None:
+    result = annotated["result"]
+    ev, store = result.evaluations["noisy@v2"], result.alignment.stores["noisy@v2"]
+
+    def batches():
+        for b in iter_annotated(store, ev, 0.1, batch_size=batch_size):
+            yield ma._take(b, np.arange(b.n)[::-1]) if reverse else b  # reversed: each batch is sorted first
+
+    got, ref = list(iter_frames(batches())), list(_iter_frames_reference(batches()))
+    assert len(got) == len(ref) == annotated["counts"][TOPIC_INTERVALS]
+    for a, b in zip(got, ref):
+        for name in ma._ROW_FIELDS:
+            x, y = getattr(a, name), getattr(b, name)
+            assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), name
+
+
+def test_a_batch_is_released_before_the_next_one_is_read(annotated: dict) -> None:
+    import weakref
+
+    result = annotated["result"]
+    ev, store = result.evaluations["noisy@v2"], result.alignment.stores["noisy@v2"]
+    previous: list[weakref.ref] = []
+    alive: list[bool] = []
+
+    def batches():
+        for b in iter_annotated(store, ev, 0.1, batch_size=5):
+            if previous:
+                alive.append(previous[-1]() is not None)  # still referenced while this batch is made?
+            previous.append(weakref.ref(b.pred_xy_m))
+            yield b
+
+    n_frames = sum(1 for _ in iter_frames(batches()))  # frames consumed and dropped, as the writer does
+    # The carried frame is a copy, so no batch outlives its frames (a view would keep it alive).
+    assert n_frames == annotated["counts"][TOPIC_INTERVALS] and len(alive) > 10 and not any(alive)
+
+
+def test_band_outline_in_blocks_equals_one_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    from replay.export import frames
+
+    rng = np.random.default_rng(4)
+    pred = np.cumsum(rng.normal(0.0, 1.0, (600, 3, 6, 2)), axis=2)
+    pred[5, 1] = np.nan  # an absent mode
+    q_s, q_d = rng.random((600, 6)) * 3, rng.random((600, 6))
+    q_s[7] = np.inf  # an infinite interval is drawn at the 1e6 cap
+    blocked = frames.band_outline_xy(pred, q_s, q_d)
+    monkeypatch.setattr(frames, "_BAND_BLOCK", 10**9)
+    whole = frames.band_outline_xy(pred, q_s, q_d)
+    assert blocked.shape == whole.shape == (600, 3, 15, 2) and blocked.dtype == whole.dtype == np.float64
+    assert np.array_equal(blocked, whole, equal_nan=True)
+    assert np.isfinite(whole[0]).all() and np.isnan(whole[5, 1]).all()

@@ -263,3 +263,65 @@ def test_best_mode_mae_uses_the_calibration_best_mode():
 def test_best_mode_mae_empty_is_nan():
     out = best_mode_mae(np.zeros((0, 6, 3, 2)), np.zeros((0, 6), bool))
     assert out.shape == (3, 2) and np.isnan(out).all()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# float32 inputs (the aligned tables' dtype): the float64 results, without a float64 copy
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _float32_modes(rng: np.random.Generator, n: int = 60, k: int = 3, t: int = 5):
+    mask = rng.random((n, k)) < 0.7
+    mask[:, 0] = True
+    pred = rng.normal(0.0, 3.0, (n, k, t, 2)).astype(np.float32)
+    pred[~mask] = np.nan
+    gt = rng.normal(0.0, 3.0, (n, t, 2)).astype(np.float32)
+    return pred, gt, mask
+
+
+def test_joint_covered_compares_float32_exactly():
+    pred, gt, mask = _float32_modes(np.random.default_rng(1))
+    err = pred - gt[:, None]
+    # Radii equal to float32 |err| values: instances exactly on the boundary of the box.
+    q = np.abs(err[:, 0]).astype(np.float64)
+    q_s, q_d = (np.quantile(q[..., c], 0.9, axis=0, method="higher") for c in (0, 1))  # data values
+    got = joint_covered(err, mask, q_s, q_d)
+    ref = joint_covered(err.astype(np.float64), mask, q_s, q_d)
+    np.testing.assert_array_equal(got, ref)
+    assert 0 < got.sum() < got.size
+    # The boundary is inclusive: an instance whose radius is its own error is covered.
+    one = err[:1, :1]
+    assert joint_covered(one, np.ones((1, 1), bool), np.abs(one[0, 0, :, 0]), np.abs(one[0, 0, :, 1])).tolist() == [True]
+
+
+def test_point_metrics_of_float32_equal_the_float64_ones():
+    pred, gt, mask = _float32_modes(np.random.default_rng(2))
+    prob = np.where(mask, 1.0 / mask.sum(axis=1, keepdims=True), 0.0).astype(np.float32)
+    p64, g64 = pred.astype(np.float64), gt.astype(np.float64)
+    for fn in (min_ade_m, min_fde_m, miss_rate, min_fde_mode_index):
+        np.testing.assert_array_equal(fn(pred, gt, mask), fn(p64, g64, mask))
+    np.testing.assert_array_equal(brier_min_fde(pred, gt, prob, mask), brier_min_fde(p64, g64, prob.astype(np.float64), mask))
+    assert min_ade_m(pred, gt, mask).dtype == np.float64
+
+
+def test_union_area_float32_and_consecutive_blocks_equal_one_float64_call(monkeypatch):
+    import replay.metrics as m
+
+    pred, _, mask = _float32_modes(np.random.default_rng(3), n=50)
+    q_s, q_d = np.array([0.5, 1.0, 1.5, 2.0, 2.5]), np.array([0.2, 0.4, 0.6, 0.8, 1.0])
+    monkeypatch.setattr(m, "_UNION_CHUNK", 12)  # row chunks of 12 (instance, step) rows cut inside instances
+    whole = union_area_m2(pred.astype(np.float64), mask, q_s, q_d)
+    np.testing.assert_array_equal(union_area_m2(pred, mask, q_s, q_d), whole)
+    size = m.union_block_instances(5, 20)
+    assert size == 12  # 12 / gcd(5, 12) = 12 instances: 60 rows, five whole chunks
+    blocks = [union_area_m2(pred[s : s + size], mask[s : s + size], q_s, q_d) for s in range(0, 50, size)]
+    np.testing.assert_array_equal(np.concatenate(blocks), whole)
+    assert np.isfinite(whole).all() and (whole > 0).all()
+
+
+@pytest.mark.parametrize(("n_steps", "wanted", "expected"), [(80, 2184, 2048), (80, 5, 1024), (16384, 1, 1), (3, 1, 16384)])
+def test_union_block_instances_is_a_multiple_of_the_row_chunk_unit(n_steps, wanted, expected):
+    from replay.metrics import _UNION_CHUNK, union_block_instances
+
+    got = union_block_instances(n_steps, wanted)
+    assert got == expected and (got * n_steps) % _UNION_CHUNK == 0

@@ -14,9 +14,12 @@ import numpy as np
 
 from replay import metrics
 from replay.evaluation import Evaluation
-from replay.io.aligned_store import iter_rows, read_meta
+from replay.io.aligned_store import iter_rows_bounded, read_meta
 from replay.model import SCENARIO_LABELS, Completeness
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
+
+
+_BAND_BLOCK = 256  # instances per block in band_outline_xy (temporaries of a few MB)
 
 
 def display_alpha(alphas: tuple[float, ...]) -> float:
@@ -40,6 +43,14 @@ def band_outline_xy(pred_xy_m: NDArrayFloat, q_s_m: NDArrayFloat, q_d_m: NDArray
         (N, K, 2T + 3, 2) closed polylines (first point repeated last); NaN for masked modes.
     """
     p = pred_xy_m
+    if p.shape[0] > _BAND_BLOCK:  # per-instance arithmetic: blocks bound the temporaries, same values
+        first = band_outline_xy(p[:_BAND_BLOCK], q_s_m[:_BAND_BLOCK], q_d_m[:_BAND_BLOCK])
+        out = np.empty((p.shape[0], *first.shape[1:]), dtype=first.dtype)
+        out[:_BAND_BLOCK] = first
+        for start in range(_BAND_BLOCK, p.shape[0], _BAND_BLOCK):
+            sl = slice(start, start + _BAND_BLOCK)
+            out[sl] = band_outline_xy(p[sl], q_s_m[sl], q_d_m[sl])
+        return out
     tangent = np.gradient(p, axis=2) if p.shape[2] > 1 else np.zeros_like(p)
     norm = np.linalg.norm(tangent, axis=-1, keepdims=True)
     tangent = np.where(norm > 1e-9, tangent / np.where(norm > 1e-9, norm, 1.0), np.array([1.0, 0.0]))
@@ -118,7 +129,7 @@ def iter_annotated(store, evaluation: Evaluation, alpha: float, batch_size: int 
     crit = np.array([evaluation.reliability[(lbl, alpha)].critical.step for lbl in labels], dtype=np.int64)
     test_idx = evaluation.split.test_idx
     complete_seen = 0
-    for rows in iter_rows(store, _COLUMNS, batch_size=batch_size):
+    for rows in iter_rows_bounded(store, _COLUMNS, batch_size=batch_size):  # no read-ahead: memory of a batch
         sc = rows["scenario"].astype(np.int64)
         n = sc.shape[0]
         complete = rows["completeness"] == Completeness.COMPLETE
@@ -130,8 +141,9 @@ def iter_annotated(store, evaluation: Evaluation, alpha: float, batch_size: int 
         mask = rows["mode_mask"].astype(bool)
         qs, qd = q_s[sc], q_d[sc]
         covered = np.zeros(n, dtype=bool)
+        e = None
         if is_test.any():
-            e = rows["err_sd_m"][is_test].astype(np.float64)
+            e = rows["err_sd_m"][is_test]  # float32: joint_covered compares it with the radii exactly
             # Instances share their scenario's radii: evaluate coverage one scenario at a time.
             sub = np.zeros(int(is_test.sum()), dtype=bool)
             for c in np.unique(sc[is_test]):
@@ -141,7 +153,7 @@ def iter_annotated(store, evaluation: Evaluation, alpha: float, batch_size: int 
         steps = crit[sc]
         at = np.clip(steps, 1, meta.num_steps) - 1
         critical_xy = pred[np.arange(n)[:, None], np.arange(pred.shape[1])[None, :], at[:, None]]
-        yield AnnotatedBatch(
+        batch = AnnotatedBatch(
             predictor=meta.predictor,
             alpha=alpha,
             step_s=meta.step_s,
@@ -164,3 +176,5 @@ def iter_annotated(store, evaluation: Evaluation, alpha: float, batch_size: int 
             is_test=is_test,
             covered=covered,
         )
+        del rows, pred, e  # the read batch is not held while the consumer works on the annotated one
+        yield batch

@@ -437,7 +437,11 @@ def iter_frames(batches: Iterable[AnnotatedBatch]) -> Iterator[AnnotatedBatch]:
 
     Rows come in store order, which follows the input's prediction messages. A batch that is not sorted
     by (log time, t0) is sorted stably first, so a frame's rows are contiguous; a frame cut by a batch
-    boundary is carried over and joined to the next batch.
+    boundary is carried over and joined to the next batch's first frame.
+
+    Memory: a frame is a view of its batch, but the carried frame is a copy and only it (not the whole
+    batch) is joined to the next batch, so one batch is held at a time, not three (the previous batch
+    kept alive by the carried view, the new one and their concatenation).
     """
     carry: AnnotatedBatch | None = None
     for b in batches:
@@ -447,18 +451,23 @@ def iter_frames(batches: Iterable[AnnotatedBatch]) -> Iterator[AnnotatedBatch]:
         if b.n > 1 and np.any((lt[1:] < lt[:-1]) | ((lt[1:] == lt[:-1]) & (t0[1:] < t0[:-1]))):
             b = _take(b, np.lexsort((t0, lt)))
             lt, t0 = b.log_time_ns, b.t0_ns
+        cuts = (np.flatnonzero((lt[1:] != lt[:-1]) | (t0[1:] != t0[:-1])) + 1).tolist()
+        bounds = [0, *cuts, b.n]
+        first = _take(b, slice(bounds[0], bounds[1]))
         if carry is not None:
             if carry.log_time_ns[0] == lt[0] and carry.t0_ns[0] == t0[0]:
-                b = _concat(carry, b)
-                lt, t0 = b.log_time_ns, b.t0_ns
+                first = _concat(carry, first)
             else:
                 yield carry
             carry = None
-        cuts = (np.flatnonzero((lt[1:] != lt[:-1]) | (t0[1:] != t0[:-1])) + 1).tolist()
-        bounds = [0, *cuts, b.n]
-        for s, e in zip(bounds[:-2], bounds[1:-1]):
-            yield _take(b, slice(s, e))
-        carry = _take(b, slice(bounds[-2], bounds[-1]))
+        if len(bounds) == 2:  # one frame, which may go on in the next batch
+            carry = _take(first, np.arange(first.n))  # a copy: the batch is not kept alive by it
+        else:
+            yield first
+            for s, e in zip(bounds[1:-2], bounds[2:-1]):
+                yield _take(b, slice(s, e))
+            carry = _take(b, np.arange(bounds[-2], bounds[-1]))  # a copy, as above
+        b = first = None  # drop this batch before the next one is made
     if carry is not None:
         yield carry
 

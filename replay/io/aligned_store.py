@@ -245,6 +245,24 @@ def _to_numpy(batch: pa.RecordBatch, meta: StoreMeta) -> dict[str, np.ndarray]:
 
 def iter_rows(path: Path, columns: Sequence[str] | None = None, batch_size: int = 4096) -> Iterator[dict[str, np.ndarray]]:
     """Stream a stored table back as dicts of (n, ...) numpy arrays; ``err_sd_m`` is derived on the fly."""
+    return _iter_rows(path, columns, batch_size, pre_buffer=True)
+
+
+def iter_rows_bounded(
+    path: Path, columns: Sequence[str] | None = None, batch_size: int = 4096
+) -> Iterator[dict[str, np.ndarray]]:
+    """:func:`iter_rows` (the same batches, the same values) with memory bounded by a batch.
+
+    pyarrow's default read-ahead (``pre_buffer``) fetches the selected columns of every row group before
+    the first batch: with it, a pass over a 150 MB table holds about 200 MB in Arrow's memory pool, a size
+    that grows with the log. Here each part is read without it, a few row groups at a time.
+    """
+    return _iter_rows(path, columns, batch_size, pre_buffer=False)
+
+
+def _iter_rows(
+    path: Path, columns: Sequence[str] | None, batch_size: int, pre_buffer: bool
+) -> Iterator[dict[str, np.ndarray]]:
     k = read_meta(path).num_modes
     wanted = None if columns is None else list(columns)
     stored = None
@@ -252,7 +270,7 @@ def iter_rows(path: Path, columns: Sequence[str] | None = None, batch_size: int 
         stored = list(dict.fromkeys(c for w in wanted for c in _DERIVED.get(w, (w,))))
     for part in store_parts(path):
         meta = _read_part_meta(part)
-        for batch in pq.ParquetFile(part).iter_batches(batch_size=batch_size, columns=stored):
+        for batch in pq.ParquetFile(part, pre_buffer=pre_buffer).iter_batches(batch_size=batch_size, columns=stored):
             out = _to_numpy(batch, meta)
             if meta.num_modes < k:
                 out = _pad_modes(out, k)
@@ -276,3 +294,48 @@ def read_columns(path: Path, columns: Sequence[str], filter_complete: bool = Tru
         keep = out["completeness"] == 0
         out = {c: v[keep] for c, v in out.items()}
     return out
+
+
+def read_complete(path: Path, columns: Sequence[str], batch_size: int = 1024) -> dict[str, np.ndarray]:
+    """Whole columns of the complete instances, in the stored dtypes (float32 coordinates, ``err_sd_m`` derived).
+
+    Same values as ``read_columns(path, columns)``, but each column is filled batch by batch into one array
+    allocated up front (the complete rows are counted first, from the small ``completeness`` column): no
+    list of batches, no concatenation and no filtered copy, and no read-ahead (:func:`iter_rows_bounded`),
+    so the peak is the result plus one batch.
+    String columns (``agent_id``, whose width varies per batch) are joined at the end.
+
+    Args:
+        path: a stored table.
+        columns: the columns to read (``err_sd_m`` included).
+        batch_size: rows per batch read.
+
+    Returns:
+        ``{column: (n_complete, ...) array}``.
+    """
+    wanted = list(dict.fromkeys(columns))
+    n = sum(int((b["completeness"] == 0).sum()) for b in iter_rows_bounded(path, ["completeness"], batch_size=65536))
+    out: dict[str, np.ndarray] = {}
+    strings: dict[str, list[np.ndarray]] = {}
+    pos = 0
+    for rows in iter_rows_bounded(path, list(dict.fromkeys([*wanted, "completeness"])), batch_size=batch_size):
+        keep = rows["completeness"] == 0
+        m = int(keep.sum())
+        for c in wanted:
+            v = rows[c][keep]
+            if v.dtype.kind == "U":
+                strings.setdefault(c, []).append(v)
+                continue
+            if c not in out:
+                out[c] = np.empty((n, *v.shape[1:]), dtype=v.dtype)
+            np.copyto(out[c][pos : pos + m], v, casting="safe")
+        pos += m
+    meta = read_meta(path)
+    shapes = {**_ARRAY_COLUMNS, "err_sd_m": _ARRAY_COLUMNS["pred_sd_m"]}
+    for c in wanted:
+        if c in strings:
+            out[c] = np.concatenate(strings[c])
+        elif c not in out:  # a table without rows
+            shape, dtype = shapes.get(c, (lambda k, t: (), np.int64))
+            out[c] = np.zeros((0, *shape(meta.num_modes, meta.num_steps)), dtype=str if c == "agent_id" else dtype)
+    return {c: out[c] for c in wanted}

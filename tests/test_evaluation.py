@@ -1,0 +1,227 @@
+"""replay.evaluation over float32 instances and row indices: the numbers of the float64 copies, less memory.
+
+The aligned tables store float32; ``load_instances`` keeps it, and the evaluation indexes the held-out and
+calibration sides instead of copying them, upcasting blocks of rows where it computes. Every result must be
+the one of the float64 arrays and of the copied subsets, to the last bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import numpy as np
+import pytest
+
+from replay import evaluation, metrics
+from replay.config import ReadConfig
+from replay.evaluation import CalibrationConfig, Instances, evaluate, measure, point_metrics, reliability_by_scenario
+from replay.io.aligned_store import iter_rows, iter_rows_bounded, read_columns, read_complete
+from replay.pipeline import INSTANCE_COLUMNS, concat_instances, load_instances, run_alignment
+from replay.reliability import RiskConfig
+
+FLOATS = ("err_sd_m", "pred_sd_m", "mode_prob", "pred_xy_m", "gt_xy_m")
+
+
+def synthetic_instances(rng: np.random.Generator, n: int = 400, k: int = 3, t: int = 5, agents: int = 80) -> Instances:
+    """Float32 instances with absent modes (NaN), four scenarios and ``agents`` split groups."""
+    mask = rng.random((n, k)) < 0.75
+    mask[:, 0] = True
+    gt_sd = rng.normal(0.0, 2.0, (n, t, 2)).astype(np.float32)
+    pred_sd = (gt_sd[:, None] + np.cumsum(rng.normal(0.0, 0.7, (n, k, t, 2)), axis=2)).astype(np.float32)
+    pred_sd[~mask] = np.nan
+    err = pred_sd - gt_sd[:, None]  # float32 arithmetic, as the store derives it
+    gt_xy = rng.normal(0.0, 30.0, (n, t, 2)).astype(np.float32)
+    pred_xy = (gt_xy[:, None] + rng.normal(0.0, 1.5, (n, k, t, 2))).astype(np.float32)
+    pred_xy[~mask] = np.nan
+    prob = np.where(mask, rng.random((n, k)), 0.0)
+    prob = (prob / prob.sum(axis=1, keepdims=True)).astype(np.float32)
+    return Instances(
+        err_sd_m=err,
+        pred_sd_m=pred_sd,
+        mode_mask=mask,
+        mode_prob=prob,
+        pred_xy_m=pred_xy,
+        gt_xy_m=gt_xy,
+        scenario=rng.integers(0, 4, n).astype(np.int64),
+        group=np.array([f"agent{i % agents}" for i in range(n)]),
+        t0_ns=np.arange(n, dtype=np.int64),
+    )
+
+
+def as_float64(inst: Instances) -> Instances:
+    return dataclasses.replace(inst, **{f: getattr(inst, f).astype(np.float64) for f in FLOATS})
+
+
+def assert_same(a: object, b: object, path: str = "") -> None:
+    """Exact equality of nested results: arrays and floats bit for bit (NaN equal to NaN)."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape, path
+        if a.dtype.kind in "fc" or b.dtype.kind in "fc":
+            assert np.array_equal(a, b, equal_nan=True), path
+        else:
+            assert np.array_equal(a, b), path
+    elif dataclasses.is_dataclass(a) and not isinstance(a, type):
+        assert type(a) is type(b), path
+        for f in dataclasses.fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
+    elif isinstance(a, dict) or hasattr(a, "items"):
+        assert list(a) == list(b), path
+        for key in a:
+            assert_same(a[key], b[key], f"{path}[{key!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and math.isnan(a):
+        assert isinstance(b, float) and math.isnan(b), path
+    elif isinstance(a, enum.Enum) or a is None or isinstance(a, (str, bool, int, float)):
+        assert a == b, f"{path}: {a!r} != {b!r}"
+    else:
+        assert_same(dataclasses.asdict(a) if dataclasses.is_dataclass(a) else vars(a), vars(b), path)
+
+
+@pytest.fixture(scope="module")
+def inst() -> Instances:
+    return synthetic_instances(np.random.default_rng(7))
+
+
+CFG = CalibrationConfig(alphas=(0.3, 0.1), seed=3)
+
+
+def test_evaluate_on_float32_equals_the_float64_path(inst: Instances) -> None:
+    assert inst.err_sd_m.dtype == np.float32
+    got = evaluate("p@1", 0.1, inst, CFG, RiskConfig())
+    ref = evaluate("p@1", 0.1, as_float64(inst), CFG, RiskConfig())
+    assert got.calibration == ref.calibration
+    assert_same(got.intervals, ref.intervals)
+    assert_same(got.points, ref.points)
+    assert_same(got.mae_sd_m, ref.mae_sd_m)
+    assert_same(got.reliability, ref.reliability)
+    assert_same(got.reliability_raw, ref.reliability_raw)
+    # Not vacuous: finite radii, covered and uncovered instances, finite union areas.
+    iv = got.intervals[("all", 0.1)]
+    assert iv.n_test > 50 and 0.0 < iv.joint_coverage < 1.0 and math.isfinite(iv.union_area_m2)
+
+
+def test_row_indices_equal_copied_subsets(inst: Instances) -> None:
+    ref = evaluate("p@1", 0.1, inst, CFG, RiskConfig())
+    test_idx, cal_idx = ref.split.test_idx, ref.split.cal_idx
+    assert_same(measure(inst, ref.calibration, rows=test_idx), measure(as_float64(inst).take(test_idx), ref.calibration))
+    assert_same(point_metrics(inst, rows=test_idx), point_metrics(as_float64(inst).take(test_idx)))
+    mae, fitted, raw = reliability_by_scenario(inst, ref.calibration, RiskConfig(), rows=cal_idx)
+    mae_ref, fitted_ref, raw_ref = reliability_by_scenario(as_float64(inst).take(cal_idx), ref.calibration, RiskConfig())
+    assert_same(mae, mae_ref)
+    assert_same(fitted, fitted_ref)
+    assert_same(raw, raw_ref)
+    # The reliability MAE is the best-mode MAE of the copied float64 subset.
+    sub = as_float64(inst).take(cal_idx)
+    normal = sub.scenario == 0
+    np.testing.assert_array_equal(mae["normal_driving"], metrics.best_mode_mae(sub.err_sd_m[normal], sub.mode_mask[normal]))
+
+
+def test_small_blocks_do_not_change_the_results(inst: Instances, monkeypatch: pytest.MonkeyPatch) -> None:
+    ref = evaluate("p@1", 0.1, as_float64(inst), CFG, RiskConfig())
+    test_idx = ref.split.test_idx
+    # Union areas as one call over each scenario's copied float64 instances.
+    pred, mask, sc = (as_float64(inst).take(test_idx).__getattribute__(f) for f in ("pred_sd_m", "mode_mask", "scenario"))
+    iv = ref.calibration.interval("roundabout", 0.3)
+    one_call = float(np.mean(metrics.union_area_m2(pred[sc == 3], mask[sc == 3], iv.q_s_m, iv.q_d_m)))
+    # Blocks of a few instances, and union row chunks (12 rows = 2.4 instances of T=5) cut inside instances.
+    monkeypatch.setattr(evaluation, "BLOCK_ELEMENTS", 3 * 30)
+    monkeypatch.setattr(metrics, "_UNION_CHUNK", 12)
+    assert metrics.union_block_instances(5, 3) == 12
+    got = evaluate("p@1", 0.1, inst, CFG, RiskConfig())
+    assert_same(got.intervals, ref.intervals)
+    assert_same(got.points, ref.points)
+    assert_same(got.mae_sd_m, ref.mae_sd_m)
+    assert got.intervals[("roundabout", 0.3)].union_area_m2 == one_call
+
+
+def test_point_metrics_hand_example_in_float32() -> None:
+    # Instance 0: mode 0 exact until a 3 m miss at the end, mode 1 1 m off all along (min-FDE mode 1).
+    # Instance 1: one mode, 2.5 m off at the end (a miss).
+    pred = np.array(
+        [
+            [[[0.0, 0.0], [3.0, 0.0]], [[1.0, 0.0], [1.0, 0.0]]],
+            [[[0.0, 0.5], [0.0, 2.5]], [[np.nan, np.nan], [np.nan, np.nan]]],
+        ],
+        dtype=np.float32,
+    )
+    gt = np.zeros((2, 2, 2), dtype=np.float32)
+    mask = np.array([[True, True], [True, False]])
+    prob = np.array([[0.25, 0.75], [1.0, 0.0]], dtype=np.float32)
+    inst = Instances(
+        err_sd_m=np.zeros((2, 2, 2, 2), np.float32), pred_sd_m=np.zeros((2, 2, 2, 2), np.float32),
+        mode_mask=mask, mode_prob=prob, pred_xy_m=pred, gt_xy_m=gt, scenario=np.array([0, 1]),
+        group=np.array(["a", "b"]), t0_ns=np.array([0, 1]),
+    )
+    out = point_metrics(inst)
+    assert (out["normal_driving"].min_ade_m, out["normal_driving"].min_fde_m) == (1.0, 1.0)
+    assert (out["normal_driving"].miss_rate, out["normal_driving"].brier_min_fde) == (0.0, 1.0625)
+    assert (out["lane_change"].min_ade_m, out["lane_change"].min_fde_m, out["lane_change"].miss_rate) == (1.5, 2.5, 1.0)
+    assert out["all"].n == 2 and out["all"].min_fde_m == 1.75 and out["all"].miss_rate == 0.5
+    assert out["intersection"].n == 0 and math.isnan(out["intersection"].min_ade_m)
+    assert_same(out, point_metrics(as_float64(inst)))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Loading: float32 as stored, batch by batch
+# ----------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory: pytest.TempPathFactory):
+    from logs import tiny_messages
+    from replay.io.native_writer import write_messages
+
+    d = tmp_path_factory.mktemp("store")
+    log = d / "tiny.mcap"
+    write_messages(log, tiny_messages())
+    al = run_alignment(log, ReadConfig(workers=1), work_dir=d)
+    return next(iter(al.stores.values()))
+
+
+def test_load_instances_keeps_the_stored_float32(tiny_store) -> None:
+    inst = load_instances(tiny_store)
+    ref = read_columns(tiny_store, INSTANCE_COLUMNS)  # the stored values, complete rows
+    assert inst.n == ref["t0_ns"].shape[0] > 0
+    for name in FLOATS:
+        arr = getattr(inst, name)
+        assert arr.dtype == np.float32, name
+        assert np.array_equal(arr, ref[name], equal_nan=True), name
+    n, k, t, _ = inst.pred_sd_m.shape
+    assert inst.err_sd_m.shape == inst.pred_xy_m.shape == (n, k, t, 2) and inst.gt_xy_m.shape == (n, t, 2)
+    assert inst.mode_mask.dtype == bool and inst.scenario.dtype == np.int64 and inst.t0_ns.dtype == np.int64
+    np.testing.assert_array_equal(inst.group, ref["agent_id"])
+    assert (load_instances(tiny_store, group_prefix="0:x").group == "0:x").all()
+
+
+def test_read_complete_equals_read_columns_in_any_batch_size(tiny_store) -> None:
+    ref = read_columns(tiny_store, INSTANCE_COLUMNS)
+    for batch_size in (1, 7, 4096):
+        got = read_complete(tiny_store, INSTANCE_COLUMNS, batch_size=batch_size)
+        assert list(got) == list(INSTANCE_COLUMNS)
+        for name in INSTANCE_COLUMNS:
+            assert got[name].dtype == ref[name].dtype, name
+            assert np.array_equal(got[name], ref[name], equal_nan=got[name].dtype.kind == "f"), name
+
+
+def test_bounded_rows_are_the_same_batches(tiny_store) -> None:
+    cols = ["t0_ns", "agent_id", "err_sd_m", "pred_xy_m", "completeness"]
+    a = list(iter_rows(tiny_store, cols, batch_size=5))
+    b = list(iter_rows_bounded(tiny_store, cols, batch_size=5))
+    assert len(a) == len(b) > 1
+    for x, y in zip(a, b):
+        for c in cols:
+            assert np.array_equal(x[c], y[c], equal_nan=x[c].dtype.kind == "f"), c
+
+
+def test_concat_instances_keeps_dtypes_and_order(inst: Instances) -> None:
+    a, b = inst.take(np.arange(0, 10)), inst.take(np.arange(10, 25))
+    both = concat_instances([a, b])
+    assert both.n == 25 and both.err_sd_m.dtype == np.float32
+    assert_same(both, inst.take(np.arange(25)))
+    assert concat_instances([a]) is a  # one part: no copy
