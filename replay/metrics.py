@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from replay import _kernels
 from replay.conformal import best_mode_abs_err, best_mode_index
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -126,7 +127,9 @@ def union_area_m2(
     modes k. The union area is exact, by coordinate compression: the 2K s-edges cut the plane into strips
     and the 2K d-edges into cells; a cell of the grid is covered iff some box covers both its strip and its
     row (box edges are grid lines, so a box covers a grid cell entirely or not at all). The covered test is
-    one batched matrix product, so there is no Python loop over instances, steps or modes.
+    one batched matrix product, so there is no Python loop over instances, steps or modes. With numba (the
+    ``fast`` extra) a compiled kernel does the same arithmetic in the same order row by row, with bit masks
+    for the covered cells instead of the grids (about 10x faster; the same areas to the last bit).
 
     Rows are processed in blocks of ``_UNION_CHUNK`` (instance, step) rows, each block's instances upcast to
     float64 on their own, so memory is bounded by a block whatever N and the input's dtype (float32 or
@@ -163,6 +166,11 @@ def union_area_m2(
     qs_f = np.where(finite_t, qs, 0.0)
     qd_f = np.where(finite_t, qd, 0.0)
 
+    if _kernels.enabled() and k <= _kernels.UNION_MAX_MODES:
+        # The compiled rows: the same arithmetic in the same order, without the (B, 2K-1, 2K-1) grids.
+        area = _kernels.union_area(pred, mask, qs_f, qd_f)
+        area[:, ~finite_t] = np.inf
+        return area.mean(axis=1)
     # Rows are (instance, step) pairs, in blocks of _UNION_CHUNK rows; a block's rows come from the
     # instances i0..i1-1 (a block may start or end inside an instance).
     area = np.empty(n * n_steps)
@@ -185,7 +193,7 @@ def union_area_m2(
         active_s = (active_s & m).astype(np.float64)
         active_d = (active_d & m).astype(np.float64)
         covered = np.matmul(active_s.transpose(0, 2, 1), active_d) > 0  # (B, 2K-1, 2K-1)
-        area[start:stop] = np.einsum("bi,bij,bj->b", width_s, covered, width_d)
+        area[start:stop] = _grid_area(width_s, covered, width_d)
     area = area.reshape(n, n_steps)
     area[:, ~finite_t] = np.inf
     return area.mean(axis=1)
@@ -210,6 +218,29 @@ def union_block_instances(n_steps: int, max_instances: int) -> int:
     """
     unit = _UNION_CHUNK // math.gcd(int(n_steps), _UNION_CHUNK)
     return unit * max(1, int(max_instances) // unit)
+
+
+def _grid_area(width_s: NDArrayFloat, covered: NDArrayBool, width_d: NDArrayFloat) -> NDArrayFloat:
+    """Covered area of each row's grid: ``sum_i width_s[i] * sum_j covered[i, j] * width_d[j]``.
+
+    Both sums run in index order (a loop over the 2K - 1 cells, vectorised over the rows), the order the
+    compiled kernel (:func:`replay._kernels.union_area`) adds in, so the two paths agree to the last bit.
+
+    Args:
+        width_s: (B, S) strip widths.
+        covered: (B, S, D) True where a box covers cell (i, j).
+        width_d: (B, D) row heights.
+
+    Returns:
+        (B,) areas.
+    """
+    length = np.zeros(covered.shape[:2])
+    for j in range(covered.shape[2]):  # over the 2K - 1 rows of the grid, not over points or instances
+        length += covered[:, :, j] * width_d[:, None, j]
+    area = np.zeros(covered.shape[0])
+    for i in range(covered.shape[1]):
+        area += width_s[:, i] * length[:, i]
+    return area
 
 
 def _strips(center: NDArrayFloat, half_width: NDArrayFloat) -> tuple[NDArrayBool, NDArrayFloat]:

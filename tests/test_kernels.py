@@ -259,3 +259,63 @@ def test_distance_to_lanes_equals_nearest_on_lane() -> None:
             _kernels.set_enabled(prev)
         got = _kernels.distance_to_lanes(geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, lane, pts, extend)
         _bitwise(want, got, name=f"extend_end {extend}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Union area of the interval boxes: the compiled rows against the numpy grids, bit for bit
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _union_case(seed: int, integer: bool, float32: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    n, k, t = int(rng.integers(1, 200)), int(rng.integers(1, 9)), int(rng.integers(1, 20))
+    pred = rng.normal(0.0, 3.0, (n, k, t, 2))
+    qs, qd = np.abs(rng.normal(1.0, 0.5, t)), np.abs(rng.normal(0.5, 0.3, t))
+    if integer:  # boxes that touch and coincide exactly: ties between edges
+        pred, qs, qd = np.round(pred), np.round(qs), np.round(qd * 2.0) / 2.0
+    mask = rng.random((n, k)) < 0.7
+    mask[np.arange(n), rng.integers(0, k, n)] = True
+    pred[~mask] = np.nan
+    return (pred.astype(np.float32) if float32 else pred), mask, qs, qd
+
+
+@needs_numba
+@pytest.mark.parametrize(
+    ("seed", "integer", "float32"),
+    [(s, i, f) for s in range(4) for i in (False, True) for f in (False, True)],
+    ids=lambda v: str(v),
+)
+def test_union_area_compiled_equals_numpy_bitwise(seed: int, integer: bool, float32: bool) -> None:
+    from replay.metrics import union_area_m2
+
+    pred, mask, qs, qd = _union_case(seed, integer, float32)
+    ref, got = _Path.both(union_area_m2, pred, mask, qs, qd)
+    np.testing.assert_array_equal(got, ref)
+    assert np.all(got > 0.0)
+
+
+@needs_numba
+def test_union_area_compiled_infinite_radius_and_hand_case() -> None:
+    from replay.metrics import union_area_m2
+
+    # Two 2 x 1 boxes overlapping by half in s: 3 m^2 at step 1; an infinite radius at step 2 makes the mean inf.
+    pred = np.array([[[[0.0, 0.0], [0.0, 0.0]], [[1.0, 0.0], [1.0, 0.0]]]])  # N=1, K=2, T=2
+    mask = np.ones((1, 2), bool)
+    ref, got = _Path.both(union_area_m2, pred, mask, np.array([1.0, 1.0]), np.array([0.5, 0.5]))
+    assert got.tolist() == ref.tolist() == [3.0]
+    ref, got = _Path.both(union_area_m2, pred, mask, np.array([1.0, np.inf]), np.array([0.5, 0.5]))
+    assert got.tolist() == ref.tolist() == [np.inf]
+
+
+@needs_numba
+def test_union_area_more_modes_than_the_kernel_takes_use_numpy() -> None:
+    from replay.metrics import union_area_m2
+
+    k = _kernels.UNION_MAX_MODES + 1
+    pred = np.zeros((2, k, 3, 2))
+    pred[..., 0] = np.arange(k)[None, :, None] * 3.0  # K disjoint 2 x 1 boxes along s
+    ref, got = _Path.both(union_area_m2, pred, np.ones((2, k), bool), np.ones(3), np.full(3, 0.5))
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_allclose(got, 2.0 * k)
+    with pytest.raises(ValueError, match=f"K = {k} modes exceeds {_kernels.UNION_MAX_MODES}"):
+        _kernels.union_area(pred, np.ones((2, k), bool), np.ones(3), np.full(3, 0.5))
