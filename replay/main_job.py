@@ -20,6 +20,7 @@ from replay.evaluation import CalibrationConfig
 from replay.io.mcap_source import ReadReport
 from replay.export.frames import display_alpha
 from replay.pipeline import RunResult, run
+from replay.parallel import default_workers
 from replay.progress import progress_bar
 from replay.reliability import RiskConfig
 
@@ -93,7 +94,8 @@ def main_job(opts: MainJobOptions) -> RunResult:
 
             report = ReadReport(opts.log)
             with progress_bar("annotated mcap", unit="msg") as bar:
-                write_annotated_mcap(opts.log, result, paths["mcap"], alpha=alpha, report=report, progress=bar.update)
+                write_annotated_mcap(opts.log, result, paths["mcap"], alpha=alpha, report=report, progress=bar.update,
+                                     workers=opts.read.workers or default_workers())
             for w in report.warnings:
                 if w not in result.alignment.warnings:
                     click.echo(f"uqreplay: warning: {w}", err=True)

@@ -14,10 +14,11 @@ import multiprocessing as mp
 import os
 import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
 R = TypeVar("R")
+T = TypeVar("T")
 
 # What the forked workers run: set just before the fork, read in the child (never pickled).
 _JOB: list[Callable[[int, Callable[[int], None]], Any]] = []
@@ -101,3 +102,71 @@ def run_jobs(
             pool.terminate()
             pool.join()
 
+
+
+def stream_from_worker(
+    produce: Callable[[], Iterable[T]], size: Callable[[T], int], batch_bytes: int = 8 << 20
+) -> Iterator[T]:
+    """The items of ``produce()``, computed on a forked worker process and yielded here, in order.
+
+    For a producer whose work (encoding, say) can run beside the consumer's: the worker sends the items in
+    batches of about ``batch_bytes`` (by ``size``) over a pipe and blocks while a batch waits to be read, so it
+    runs about one batch ahead and memory stays bounded. An exception in the worker is raised here, at the
+    point of the stream where it happened. Closing the generator (or an error here) terminates the worker.
+    Where processes are not forked (see :func:`can_fork`) the items are produced here.
+
+    Args:
+        produce: makes the item iterator; called in the worker (it sees this process's state at the fork).
+        size: the size of an item in bytes, for the batches.
+        batch_bytes: about how many bytes go in one batch.
+    """
+    if not can_fork():
+        yield from produce()
+        return
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_stream_main, args=(produce, size, batch_bytes, send), daemon=True)
+    proc.start()  # forked: produce is not pickled
+    send.close()
+    try:
+        while True:
+            try:
+                kind, payload = recv.recv()
+            except EOFError:
+                proc.join()
+                raise RuntimeError(f"worker process {proc.pid} ended without its results (exit code {proc.exitcode})") from None
+            if kind == "items":
+                yield from payload
+            elif kind == "error":
+                raise payload
+            else:
+                return
+    finally:
+        recv.close()
+        if proc.is_alive():
+            proc.terminate()
+        proc.join()
+
+
+def _stream_main(produce: Callable[[], Iterable[Any]], size: Callable[[Any], int], batch_bytes: int, send: Any) -> None:
+    """The worker of :func:`stream_from_worker` (exits through multiprocessing's ``os._exit``: nothing of the
+    parent's, such as a buffered output file, is flushed twice)."""
+    _init_worker()
+    try:
+        batch: list[Any] = []
+        held = 0
+        for item in produce():
+            batch.append(item)
+            held += size(item)
+            if held >= batch_bytes:
+                send.send(("items", batch))
+                batch, held = [], 0
+        send.send(("items", batch))
+        send.send(("done", None))
+    except BaseException as exc:  # noqa: BLE001 - every failure is the parent's to raise
+        try:
+            send.send(("error", exc))
+        except Exception:  # noqa: BLE001 - an exception that does not pickle goes as its text
+            send.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+    finally:
+        send.close()

@@ -7,6 +7,7 @@ import base64
 import hashlib
 import json
 import math
+import multiprocessing as mp
 import subprocess
 import sys
 from collections import Counter
@@ -34,6 +35,7 @@ from replay.export.mcap_annotate import (
     TOPIC_CRITICAL_POINTS,
     TOPIC_INTERVALS,
     TOPIC_SCENE,
+    FrameEncoder,
     iter_frames,
     reorder_window,
     write_annotated_mcap,
@@ -43,6 +45,7 @@ from replay.io import native
 from replay.io.native_writer import INDEXES, write_messages
 from replay.io.schemas import schema_bytes, schema_json
 from replay.model import PredictionBatch, PredictorId
+from replay.parallel import can_fork
 from replay.pipeline import RunResult, run
 from replay.reliability import RiskConfig
 
@@ -442,6 +445,28 @@ def test_metadata_and_calibration_attachment(annotated: dict, tmp_path: Path) ->
 
     save_calibration(saved, CalibrationFile({k: e.calibration for k, e in result.evaluations.items()}))
     assert a.data == saved.read_bytes()
+
+
+@pytest.mark.skipif(not can_fork(), reason="frames are encoded on worker processes only where they fork")
+def test_frames_encoded_on_worker_processes_give_the_same_file(annotated: dict, tmp_path: Path) -> None:
+    out = tmp_path / "drive.uq.mcap"
+    counts = write_annotated_mcap(annotated["src"], annotated["result"], out, workers=2)
+    assert counts == annotated["counts"]
+    assert sha256(out) == sha256(annotated["out"])
+    assert mp.active_children() == []
+
+
+@pytest.mark.skipif(not can_fork(), reason="frames are encoded on worker processes only where they fork")
+def test_an_encoding_error_on_a_worker_fails_the_write_and_leaves_no_file(annotated: dict, tmp_path: Path, monkeypatch) -> None:
+    def broken(self, f):  # noqa: ANN001, ANN202 - runs in the forked worker
+        raise CalibrationError("predictor simnet@v1: broken frame")
+
+    monkeypatch.setattr(FrameEncoder, "encode", broken)
+    out = tmp_path / "drive.uq.mcap"
+    with pytest.raises(CalibrationError, match="^predictor simnet@v1: broken frame$"):
+        write_annotated_mcap(annotated["src"], annotated["result"], out, workers=2)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    assert mp.active_children() == []
 
 
 def test_input_file_is_unchanged(annotated: dict) -> None:

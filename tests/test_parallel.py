@@ -13,7 +13,7 @@ from replay.config import ReadConfig
 from replay.errors import LogFormatError
 from replay.io import log as log_mod
 from replay.io.aligned_store import iter_rows, read_columns, read_meta, store_parts
-from replay.parallel import can_fork, run_jobs
+from replay.parallel import can_fork, run_jobs, stream_from_worker
 from replay.pipeline import load_instances, run_alignment
 
 needs_fork = pytest.mark.skipif(not can_fork(), reason="worker processes are forked; this platform cannot fork")
@@ -44,6 +44,40 @@ def test_jobs_run_in_order_on_other_processes_and_report_progress() -> None:
 def test_a_jobs_error_is_raised_here_with_its_message_and_no_worker_is_left() -> None:
     with pytest.raises(LogFormatError, match=r"topic /p at log time 2: field 'xy_m' is malformed"):
         run_jobs(_fails_in_job_2, 4)
+    assert mp.active_children() == []
+
+
+def _numbered(n: int, fail_at: int | None = None):  # noqa: ANN202
+    for i in range(n):
+        if i == fail_at:
+            raise LogFormatError(f"topic /p at log time {i}: field 'xy_m' is malformed")
+        yield i, os.getpid(), b"x" * 100
+
+
+@needs_fork
+def test_a_stream_comes_from_another_process_in_order_in_batches() -> None:
+    got = list(stream_from_worker(lambda: _numbered(2000), lambda item: len(item[2]), batch_bytes=1000))
+    assert [i for i, _, _ in got] == list(range(2000))
+    assert {pid for _, pid, _ in got} != {os.getpid()} and len({pid for _, pid, _ in got}) == 1
+    assert mp.active_children() == []
+
+
+@needs_fork
+def test_a_streams_error_is_raised_where_it_happened_and_no_worker_is_left() -> None:
+    seen = []
+    with pytest.raises(LogFormatError, match=r"^topic /p at log time 700: field 'xy_m' is malformed$"):
+        for i, _, _ in stream_from_worker(lambda: _numbered(2000, fail_at=700), lambda item: 100, batch_bytes=1000):
+            seen.append(i)
+    assert seen == list(range(700))
+    assert mp.active_children() == []
+
+
+@needs_fork
+def test_closing_a_stream_early_stops_its_worker() -> None:
+    stream = stream_from_worker(lambda: _numbered(10**7), lambda item: 100, batch_bytes=10_000)
+    assert next(stream)[0] == 0
+    assert len(mp.active_children()) == 1
+    stream.close()
     assert mp.active_children() == []
 
 

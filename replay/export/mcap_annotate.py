@@ -29,6 +29,7 @@ Python loop over points or steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import heapq
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -53,6 +54,7 @@ from replay.io.native_writer import INDEXES
 from replay.io.packed import pack
 from replay.io.schemas import schema_bytes
 from replay.model import SCENARIO_LABELS
+from replay.parallel import stream_from_worker
 from replay.pipeline import RunResult
 
 TOPIC_INTERVALS = "/uq/intervals"
@@ -511,17 +513,29 @@ def reorder_window(
         yield heapq.heappop(heap)
 
 
+def _encoded_frames(frames: Iterable[AnnotatedBatch], encoder: FrameEncoder) -> Iterator[tuple[int, tuple[bytes, bytes, bytes]]]:
+    """(log time, (intervals, critical points, scene)) of each frame."""
+    for f in frames:
+        yield int(f.log_time_ns[0]), encoder.encode(f)
+
+
+def _encoded_size(item: tuple[int, tuple[bytes, bytes, bytes]]) -> int:
+    return sum(len(d) for d in item[1])
+
+
 def _annotation_items(
     rank: int,
-    frames: Iterable[AnnotatedBatch],
-    encoder: FrameEncoder,
+    encoded: Iterable[tuple[int, tuple[bytes, bytes, bytes]]],
     counts: dict[str, int],
 ) -> Iterator[_Item]:
-    """Merge items of one predictor's annotations: three messages per frame at the frame's log time."""
+    """Merge items of one predictor's annotations: three messages per frame at the frame's log time.
+
+    The sequence numbers count per topic over every predictor as the merge pulls the items, so they are
+    assigned here, in this process, even when the frames are encoded on a worker.
+    """
     seq = 0
-    for f in frames:
-        lt = int(f.log_time_ns[0])
-        for key, data in enumerate(encoder.encode(f)):
+    for lt, messages in encoded:
+        for key, data in enumerate(messages):
             topic = NEW_CHANNELS[key][0]
             yield (lt, rank, seq, key, lt, counts[topic] & 0xFFFFFFFF, data)
             counts[topic] += 1
@@ -630,6 +644,7 @@ def write_annotated_mcap(
     window_messages: int = 4096,
     report: ReadReport | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> dict[str, int]:
     """Write ``out_path``: the input log, record for record, plus the uncertainty annotations.
 
@@ -647,6 +662,8 @@ def write_annotated_mcap(
         window_messages: size of each source's re-ordering window (see :func:`reorder_window`).
         report: if given, warnings (truncated input, disorder) are added to it.
         progress: called now and then with the number of messages written since the last call.
+        workers: above 1, each predictor's frames are encoded on a worker process of its own (Linux; see
+            :func:`replay.parallel.stream_from_worker`). The file is the same byte for byte.
 
     Returns:
         Messages written per new topic.
@@ -681,6 +698,7 @@ def write_annotated_mcap(
         )
         w = copier.writer
         sources: list[Iterator[_Item]] = [reorder_window(copier.messages(), window_messages)]
+        streams: list[Iterator] = []  # closed at the end, so no worker outlives a failure
         for rank, key in enumerate(sorted(result.evaluations), start=1):
             ev = result.evaluations[key]
             store = result.alignment.stores[key]
@@ -693,7 +711,15 @@ def write_annotated_mcap(
                 ev, alphas[key], result.alignment.metas[key].first_step, topic_of.get(key, ""), lifetime_ns, style
             )
             frames = iter_frames(iter_annotated(store, ev, alphas[key]))
-            sources.append(reorder_window(_annotation_items(rank, frames, encoder, counts), window_messages))
+            encoded: Iterator[tuple[int, tuple[bytes, bytes, bytes]]]
+            if workers > 1:
+                # The frames are encoded on a worker process per predictor (JSON building is bound by the
+                # interpreter); this process copies the log, merges, and compresses.
+                encoded = stream_from_worker(functools.partial(_encoded_frames, frames, encoder), _encoded_size)
+            else:
+                encoded = _encoded_frames(frames, encoder)
+            streams.append(encoded)
+            sources.append(reorder_window(_annotation_items(rank, encoded, counts), window_messages))
 
         new_ids: dict[int, int] = {}
 
@@ -704,21 +730,26 @@ def write_annotated_mcap(
 
         last = None
         since = 0
-        for lt, rank, _, key, publish, sequence, data in heapq.merge(*sources):
-            if rank:
-                # Registered on first use, so the original channels keep the lowest ids.
-                cid = new_ids.get(key) or new_channel(key)
-            else:
-                cid = key
-            if last is not None and lt < last:
-                rep.late_messages += 1
-            else:
-                last = lt
-            w.add_message(cid, lt, data, publish, sequence)
-            since += 1
-            if progress is not None and since >= 4096:
-                progress(since)
-                since = 0
+        try:
+            for lt, rank, _, key, publish, sequence, data in heapq.merge(*sources):
+                if rank:
+                    # Registered on first use, so the original channels keep the lowest ids.
+                    cid = new_ids.get(key) or new_channel(key)
+                else:
+                    cid = key
+                if last is not None and lt < last:
+                    rep.late_messages += 1
+                else:
+                    last = lt
+                w.add_message(cid, lt, data, publish, sequence)
+                since += 1
+                if progress is not None and since >= 4096:
+                    progress(since)
+                    since = 0
+        finally:
+            for stream in streams:
+                if hasattr(stream, "close"):
+                    stream.close()
         if progress is not None and since:
             progress(since)
 
