@@ -52,7 +52,8 @@ def _read_options(f):
                      help="lanelet2 .osm map, used when the log has no map or its map fails to load."),
         click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True,
                      help="Processes of the streaming pass; 0: the machine's cores, at most 4. A log under 32 MB "
-                          "of predictions per worker uses fewer. Results are the same but for float32 rounding in a few instances."),
+                          "of predictions per worker uses fewer. Results are the same but for float32 rounding in a few instances. "
+                          "Above 1, the annotated MCAP's frames are also encoded on one process per predictor (same file)."),
     ]
     for o in reversed(opts):
         f = o(f)
