@@ -11,6 +11,10 @@ import time
 import pytest
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "sigint"])
 def test_interrupt_after_first_output_started_leaves_nothing(demo_log, tmp_path, sig):
     log = tmp_path / "demo.mcap"
@@ -20,6 +24,9 @@ def test_interrupt_after_first_output_started_leaves_nothing(demo_log, tmp_path,
     proc = subprocess.Popen(
         [sys.executable, "-m", "replay.cli", str(log), "--out-dir", str(out), "--no-rrd"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        # A suite started in the background (`make test &`) inherits SIGINT ignored, and so would the job:
+        # give it the default disposition, as a terminal's Ctrl-C would find it.
+        preexec_fn=_default_sigint,
     )
     deadline = time.monotonic() + 120
     started = False
