@@ -125,6 +125,7 @@ def stream_from_worker(
         return
     ctx = mp.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
+    _widen_pipe(send.fileno())
     proc = ctx.Process(target=_stream_main, args=(produce, size, batch_bytes, send), daemon=True)
     proc.start()  # forked: produce is not pickled
     send.close()
@@ -146,6 +147,17 @@ def stream_from_worker(
         if proc.is_alive():
             proc.terminate()
         proc.join()
+
+
+def _widen_pipe(fd: int, size: int = 1 << 20) -> None:
+    """Give a pipe a 1 MB buffer (Linux; the default 64 kB makes a batch of megabytes take hundreds of
+    context switches). Best effort: the kernel's limit (``/proc/sys/fs/pipe-max-size``) may refuse it."""
+    try:
+        import fcntl  # noqa: PLC0415 - POSIX only
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
+    except (ImportError, OSError):
+        pass
 
 
 def _stream_main(produce: Callable[[], Iterable[Any]], size: Callable[[Any], int], batch_bytes: int, send: Any) -> None:
