@@ -100,13 +100,13 @@ elif mode == "pipeline":
 elif mode == "main":
     # The whole main job (`uqreplay run LOG`): the pass, calibration and the three outputs, timed by phase.
     import tempfile
+    import replay.evaluation as E
     import replay.export.mcap_annotate as MA
     import replay.export.rerun_rrd as RR
     import replay.export.summary as SU
     import replay.pipeline as P
     from replay.cli import cli
     timed(P, "run_alignment", "pass")
-    import replay.evaluation as E
     timed(E, "evaluate", "calibrate + measure + discriminate")
     timed(MA, "write_annotated_mcap", "annotated mcap")
     timed(RR, "write_rrd", "rerun recording")
@@ -245,7 +245,7 @@ def main() -> None:
         peak = max(job["peak_rss_mb"], job["worker_rss_mb"])
         print(
             f"main job, {path.name} ({path.stat().st_size / 1e6:.0f} MB, default workers): {job['seconds']:.1f} s "
-            f"= {job['seconds'] / bare['seconds']:.1f}x the bare read, peak RSS {peak:.0f} MB; by phase (s): {st}"
+            f"= {job['seconds'] / bare['seconds']:.1f}x the bare read, peak RSS {peak:.0f} MB (largest process); by phase (s): {st}"
         )
     if args.without_spill:
         print("no-spill = the same pass writing no aligned table: read + decode + align + Frenet + classify")

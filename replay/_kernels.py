@@ -1,4 +1,5 @@
-"""Optional compiled kernels (numba) for the Frenet projection; pure numpy is the default and the reference.
+"""Optional compiled kernels (numba) for the Frenet projection and the union box area; pure numpy is the
+default and the reference.
 
 numba is an optional extra (``pip install uqreplay[fast]``). When it is importable, :mod:`replay.frenet` sends
 its nearest-segment searches here instead of through its vectorised numpy machinery; both give the same

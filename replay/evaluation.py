@@ -156,9 +156,9 @@ def measure(
 ) -> dict[tuple[str, float], IntervalMetrics]:
     """Joint coverage and areas per (scenario, alpha) on held-out instances.
 
-    Per-instance coverage and union areas are computed on blocks of instances (upcast to float64 there, in
-    blocks that :func:`replay.metrics.union_block_instances` lines up with the union's own row blocks), then
-    averaged per scenario, so the result equals that of one float64 pass over ``test``.
+    Per-instance coverage and union areas are computed on blocks of instances (upcast to float64 there; a
+    block's values do not depend on its size), then averaged per scenario, so the result equals that of one
+    float64 pass over ``test``.
 
     Args:
         test: the instances (float32 or float64 arrays).
@@ -170,8 +170,7 @@ def measure(
     """
     rows = _rows(test, rows)
     sc = test.scenario[rows]
-    n_steps = test.err_sd_m.shape[2]
-    size = metrics.union_block_instances(n_steps, BLOCK_ELEMENTS // max(1, _per_instance(test)))
+    size = max(1, BLOCK_ELEMENTS // max(1, _per_instance(test)))
     out = {}
     for label in ALL_LABELS:
         idx = rows[_select(sc, label)]

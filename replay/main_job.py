@@ -19,8 +19,8 @@ from replay.conformal import CalibrationFile, load_calibration, save_calibration
 from replay.evaluation import CalibrationConfig
 from replay.io.mcap_source import ReadReport
 from replay.export.frames import display_alpha
-from replay.pipeline import RunResult, run
 from replay.parallel import default_workers
+from replay.pipeline import RunResult, run
 from replay.progress import progress_bar
 from replay.reliability import RiskConfig
 

@@ -14,8 +14,6 @@ mode with the smallest FDE and reports all four metrics for it. We do the same.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from replay import _kernels
@@ -33,7 +31,6 @@ __all__ = [
     "min_fde_mode_index",
     "miss_rate",
     "union_area_m2",
-    "union_block_instances",
 ]
 
 MISS_THRESHOLD_M = 2.0
@@ -129,12 +126,12 @@ def union_area_m2(
     row (box edges are grid lines, so a box covers a grid cell entirely or not at all). The covered test is
     one batched matrix product, so there is no Python loop over instances, steps or modes. With numba (the
     ``fast`` extra) a compiled kernel does the same arithmetic in the same order row by row, with bit masks
-    for the covered cells instead of the grids (about 10x faster; the same areas to the last bit).
+    for the covered cells instead of the grids (4 to 6x faster; the same areas to the last bit).
 
     Rows are processed in blocks of ``_UNION_CHUNK`` (instance, step) rows, each block's instances upcast to
     float64 on their own, so memory is bounded by a block whatever N and the input's dtype (float32 or
-    float64; the result is the float64 one). Calls over consecutive slices of ``union_block_instances``
-    instances give the same values as one call over all of them.
+    float64; the result is the float64 one). Each row's area is computed on its own (elementwise, sums in
+    index order), so calls over consecutive slices of any size give the same values as one call.
 
     Args:
         pred_sd_m: (N, K, T, 2) predicted modes in Frenet metres; absent modes may be NaN.
@@ -197,27 +194,6 @@ def union_area_m2(
     area = area.reshape(n, n_steps)
     area[:, ~finite_t] = np.inf
     return area.mean(axis=1)
-
-
-def union_block_instances(n_steps: int, max_instances: int) -> int:
-    """Instances per call of :func:`union_area_m2` such that calls over consecutive blocks of this many
-    instances (the last one shorter) cut the (instance, step) rows exactly where one call over all of them
-    does, so the areas are the same to the last bit.
-
-    Args:
-        n_steps: T.
-        max_instances: the block size wanted at most (it is rounded down to a multiple of the unit, and is
-            at least one unit: ``_UNION_CHUNK / gcd(T, _UNION_CHUNK)`` instances).
-
-    Returns:
-        The block size in instances.
-
-    Examples:
-        >>> union_block_instances(80, 2500), union_block_instances(80, 10), union_block_instances(30, 10)
-        (2048, 1024, 8192)
-    """
-    unit = _UNION_CHUNK // math.gcd(int(n_steps), _UNION_CHUNK)
-    return unit * max(1, int(max_instances) // unit)
 
 
 def _grid_area(width_s: NDArrayFloat, covered: NDArrayBool, width_d: NDArrayFloat) -> NDArrayFloat:

@@ -103,7 +103,6 @@ def run_jobs(
             pool.join()
 
 
-
 def stream_from_worker(
     produce: Callable[[], Iterable[T]], size: Callable[[T], int], batch_bytes: int = 8 << 20
 ) -> Iterator[T]:
@@ -164,8 +163,8 @@ def _stream_main(produce: Callable[[], Iterable[Any]], size: Callable[[Any], int
     """The worker of :func:`stream_from_worker` (exits through multiprocessing's ``os._exit``: nothing of the
     parent's, such as a buffered output file, is flushed twice)."""
     _init_worker()
+    batch: list[Any] = []
     try:
-        batch: list[Any] = []
         held = 0
         for item in produce():
             batch.append(item)
@@ -177,6 +176,7 @@ def _stream_main(produce: Callable[[], Iterable[Any]], size: Callable[[Any], int
         send.send(("done", None))
     except BaseException as exc:  # noqa: BLE001 - every failure is the parent's to raise
         try:
+            send.send(("items", batch))  # the items made before the failure come first
             send.send(("error", exc))
         except Exception:  # noqa: BLE001 - an exception that does not pickle goes as its text
             send.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))

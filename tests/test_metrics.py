@@ -304,24 +304,20 @@ def test_point_metrics_of_float32_equal_the_float64_ones():
     assert min_ade_m(pred, gt, mask).dtype == np.float64
 
 
-def test_union_area_float32_and_consecutive_blocks_equal_one_float64_call(monkeypatch):
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "numba"])
+def test_union_area_float32_and_blocks_of_any_size_equal_one_float64_call(monkeypatch, compiled):
     import replay.metrics as m
+    from replay import _kernels
 
+    if compiled and not _kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed (the optional 'fast' extra)")
+    monkeypatch.setattr(_kernels, "_enabled", compiled)
     pred, _, mask = _float32_modes(np.random.default_rng(3), n=50)
     q_s, q_d = np.array([0.5, 1.0, 1.5, 2.0, 2.5]), np.array([0.2, 0.4, 0.6, 0.8, 1.0])
     monkeypatch.setattr(m, "_UNION_CHUNK", 12)  # row chunks of 12 (instance, step) rows cut inside instances
     whole = union_area_m2(pred.astype(np.float64), mask, q_s, q_d)
     np.testing.assert_array_equal(union_area_m2(pred, mask, q_s, q_d), whole)
-    size = m.union_block_instances(5, 20)
-    assert size == 12  # 12 / gcd(5, 12) = 12 instances: 60 rows, five whole chunks
-    blocks = [union_area_m2(pred[s : s + size], mask[s : s + size], q_s, q_d) for s in range(0, 50, size)]
-    np.testing.assert_array_equal(np.concatenate(blocks), whole)
+    for size in (1, 7, 13):  # blocks that line up with nothing
+        blocks = [union_area_m2(pred[s : s + size], mask[s : s + size], q_s, q_d) for s in range(0, 50, size)]
+        np.testing.assert_array_equal(np.concatenate(blocks), whole)
     assert np.isfinite(whole).all() and (whole > 0).all()
-
-
-@pytest.mark.parametrize(("n_steps", "wanted", "expected"), [(80, 2184, 2048), (80, 5, 1024), (16384, 1, 1), (3, 1, 16384)])
-def test_union_block_instances_is_a_multiple_of_the_row_chunk_unit(n_steps, wanted, expected):
-    from replay.metrics import _UNION_CHUNK, union_block_instances
-
-    got = union_block_instances(n_steps, wanted)
-    assert got == expected and (got * n_steps) % _UNION_CHUNK == 0

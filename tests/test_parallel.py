@@ -65,10 +65,10 @@ def test_a_stream_comes_from_another_process_in_order_in_batches() -> None:
 @needs_fork
 def test_a_streams_error_is_raised_where_it_happened_and_no_worker_is_left() -> None:
     seen = []
-    with pytest.raises(LogFormatError, match=r"^topic /p at log time 700: field 'xy_m' is malformed$"):
-        for i, _, _ in stream_from_worker(lambda: _numbered(2000, fail_at=700), lambda item: 100, batch_bytes=1000):
+    with pytest.raises(LogFormatError, match=r"^topic /p at log time 705: field 'xy_m' is malformed$"):
+        for i, _, _ in stream_from_worker(lambda: _numbered(2000, fail_at=705), lambda item: 100, batch_bytes=1000):
             seen.append(i)
-    assert seen == list(range(700))
+    assert seen == list(range(705))  # batches of 10 items: the five made before the failure arrive too
     assert mp.active_children() == []
 
 

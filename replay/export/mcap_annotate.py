@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import heapq
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -698,7 +698,7 @@ def write_annotated_mcap(
         )
         w = copier.writer
         sources: list[Iterator[_Item]] = [reorder_window(copier.messages(), window_messages)]
-        streams: list[Iterator] = []  # closed at the end, so no worker outlives a failure
+        streams: list[Generator] = []  # closed at the end, so no worker outlives a failure
         for rank, key in enumerate(sorted(result.evaluations), start=1):
             ev = result.evaluations[key]
             store = result.alignment.stores[key]
@@ -711,7 +711,7 @@ def write_annotated_mcap(
                 ev, alphas[key], result.alignment.metas[key].first_step, topic_of.get(key, ""), lifetime_ns, style
             )
             frames = iter_frames(iter_annotated(store, ev, alphas[key]))
-            encoded: Iterator[tuple[int, tuple[bytes, bytes, bytes]]]
+            encoded: Generator[tuple[int, tuple[bytes, bytes, bytes]], None, None]
             if workers > 1:
                 # The frames are encoded on a worker process per predictor (JSON building is bound by the
                 # interpreter); this process copies the log, merges, and compresses.
@@ -748,8 +748,7 @@ def write_annotated_mcap(
                     since = 0
         finally:
             for stream in streams:
-                if hasattr(stream, "close"):
-                    stream.close()
+                stream.close()
         if progress is not None and since:
             progress(since)
 
