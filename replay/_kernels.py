@@ -705,13 +705,19 @@ def path_arc_windows(
 
 @_jit
 def _lane_candidates(
-    bbox, seg_off, ax, ay, ux, uy, length, i0, i1, order, qx, qy, cap, out_pt, out_lane, out_seg, out_d2, out_tc
+    bbox, seg_off, ax, ay, ux, uy, length, run_cx, run_cy, run_r, i0, i1, order, qx, qy, cap,
+    out_pt, out_lane, out_seg, out_d2, out_tc,
 ):  # noqa: ANN001, PLR0913
     """Nearest segment of every lane to the t0 points near its box (``frenet._match_start_lanes``' loop).
 
-    Lane by lane, the points ``order[i0[i]:i1[i]]`` (x within the box ± cap) whose y is within the box ± cap,
-    each searched densely over the lane's segments with :func:`_nearest_on_polyline`'s arithmetic (clipped at
-    both ends, first among equals). Returns the number of (point, lane) rows written, in lane-major order."""
+    Lane by lane, the points ``order[i0[i]:i1[i]]`` (x within the box ± cap) whose y is within the box ± cap.
+    Each pair's nearest segment is the dense search's (:func:`_nearest_segment`'s arithmetic, clipped at both
+    ends, first among equals) wherever it is within ``cap``, found by runs of :data:`_RUN` segments: the run
+    whose circle (:func:`_run_circles` of the map's segments) is nearest is searched first, then the lane in
+    ascending order, skipping every run whose circle is farther than min(best, cap) by more than a margin far
+    above rounding. A skipped segment is farther than the best or than ``cap``, so a pair within ``cap`` gets
+    the dense result; a pair beyond it (dropped by the caller) may get another segment. Returns the number of
+    (point, lane) rows written, in lane-major order."""
     n = 0
     for i in range(bbox.shape[0]):
         s0 = seg_off[i]
@@ -726,7 +732,38 @@ def _lane_candidates(
             y = qy[p]
             if not (y >= ylo and y <= yhi):
                 continue
-            bj, best, btc = _nearest_segment(x, y, ax, ay, ux, uy, length, s0, s1)
+            # The run nearest by its circle first: its best bounds the rest.
+            c_best = np.inf
+            c0 = s0
+            for c in range(s0, s1, _RUN):
+                dx = x - run_cx[c]
+                dy = y - run_cy[c]
+                e2 = dx * dx + dy * dy
+                if e2 < c_best:
+                    c_best = e2
+                    c0 = c
+            bj, best, btc = _nearest_segment(x, y, ax, ay, ux, uy, length, c0, min(c0 + _RUN, s1))
+            tol = _PRUNE_ABS_M + _PRUNE_REL * (abs(x) + abs(y))
+            for c in range(s0, s1, _RUN):
+                if c == c0:
+                    continue
+                reach = min(np.sqrt(best), cap) + run_r[c] + tol
+                dx = x - run_cx[c]
+                dy = y - run_cy[c]
+                if dx * dx + dy * dy > reach * reach:
+                    continue
+                for k in range(c, min(c + _RUN, s1)):
+                    wx = x - ax[k]
+                    wy = y - ay[k]
+                    t = wx * ux[k] + wy * uy[k]
+                    tc = min(max(t, 0.0), length[k])
+                    a = wx - tc * ux[k]
+                    b = wy - tc * uy[k]
+                    d2 = a * a + b * b
+                    if d2 < best or (d2 == best and k < bj):
+                        best = d2
+                        bj = k
+                        btc = tc
             out_pt[n] = p
             out_lane[n] = i
             out_seg[n] = bj
@@ -746,6 +783,7 @@ def lane_candidates(
     order: NDArrayInt,
     start_xy: NDArrayFloat,
     cap: float,
+    runs: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat] | None = None,
 ) -> tuple[NDArrayInt, NDArrayInt, NDArrayInt, NDArrayFloat, NDArrayFloat]:
     """Every (point, lane) pair of the start-lane search, with the lane's nearest segment to the point.
 
@@ -757,12 +795,18 @@ def lane_candidates(
         order: (C,) indices into ``start_xy`` of the finite points, by x.
         start_xy: (B, 2) points.
         cap: largest distance of interest (the boxes are widened by it).
+        runs: :func:`run_circles` of the segments (computed here if None; callers cache it per map).
 
     Returns:
         point index, lane index, global segment index, squared distance and clipped along-segment coordinate
-        of each pair, lane by lane (points by x within a lane).
+        of each pair, lane by lane (points by x within a lane). The segment, distance and coordinate are the
+        dense search's for every pair within ``cap``; pairs beyond it are for the caller to drop.
     """
     f64 = np.float64
+    ax, ay = np.ascontiguousarray(seg_a[:, 0], f64), np.ascontiguousarray(seg_a[:, 1], f64)
+    ux, uy = np.ascontiguousarray(seg_u[:, 0], f64), np.ascontiguousarray(seg_u[:, 1], f64)
+    length = np.ascontiguousarray(seg_len, f64)
+    run_cx, run_cy, run_r = run_circles(ax, ay, ux, uy, length) if runs is None else runs
     i0 = np.searchsorted(xs, bbox[:, 0] - cap, side="left").astype(np.int64)
     i1 = np.searchsorted(xs, bbox[:, 2] + cap, side="left").astype(np.int64)
     cap_rows = int(np.maximum(i1 - i0, 0).sum())
@@ -772,14 +816,95 @@ def lane_candidates(
     out_d2 = np.empty(cap_rows, f64)
     out_tc = np.empty(cap_rows, f64)
     n = _lane_candidates(
-        np.ascontiguousarray(bbox, f64), np.ascontiguousarray(seg_off, np.int64),
-        np.ascontiguousarray(seg_a[:, 0]), np.ascontiguousarray(seg_a[:, 1]),
-        np.ascontiguousarray(seg_u[:, 0]), np.ascontiguousarray(seg_u[:, 1]), np.ascontiguousarray(seg_len, f64),
-        i0, i1, np.ascontiguousarray(order, np.int64),
+        np.ascontiguousarray(bbox, f64), np.ascontiguousarray(seg_off, np.int64), ax, ay, ux, uy, length,
+        run_cx, run_cy, run_r, i0, i1, np.ascontiguousarray(order, np.int64),
         np.ascontiguousarray(start_xy[:, 0], f64), np.ascontiguousarray(start_xy[:, 1], f64), float(cap),
         out_pt, out_lane, out_seg, out_d2, out_tc,
     )
     return out_pt[:n], out_lane[:n], out_seg[:n], out_d2[:n], out_tc[:n]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Alignment: linear interpolation on the tracks (replay.align._interpolate)
+# ----------------------------------------------------------------------------------------------------------
+
+
+@_jit
+def _interpolate_tracks(t_ns, off, x_m, y_m, agent, q_ns, max_gap_ns, out_x, out_y, out_valid, out_lo):  # noqa: ANN001
+    """``replay.align._interpolate``'s numpy arithmetic, query by query.
+
+    Each query is searched inside its agent's rows (``np.searchsorted(..., side="right")``), galloping from
+    the previous query's answer when it has the same agent (an instance's steps are consecutive and in time
+    order). The weight is the same int64 difference over the int64 gap, divided in float64, and the position
+    the same ``x0 * (1 - w) + x1 * w``, so the results are the numpy path's bit for bit."""
+    n_rows = t_ns.shape[0]
+    prev_a = -1
+    prev_hi = 0
+    for i in range(agent.shape[0]):
+        a = agent[i]
+        out_x[i] = np.nan
+        out_y[i] = np.nan
+        out_valid[i] = False
+        out_lo[i] = -1
+        if a < 0 or n_rows == 0:
+            continue
+        start = off[a]
+        end = off[a + 1]
+        t = q_ns[i]
+        g = prev_hi if a == prev_a else (start + end) >> 1
+        hi = _search_from(t_ns, start, end, t, True, g)
+        prev_a = a
+        prev_hi = hi
+        lo = hi - 1
+        has_lo = lo >= start
+        lo_c = min(max(lo, 0), n_rows - 1)
+        hi_c = min(max(hi, 0), n_rows - 1)
+        exact = has_lo and t_ns[lo_c] == t
+        gap = t_ns[hi_c] - t_ns[lo_c]
+        inside = has_lo and hi < end and gap <= max_gap_ns and not exact
+        w = (t - t_ns[lo_c]) / (gap if gap > 0 else 1) if inside else 0.0
+        px = x_m[lo_c] * (1.0 - w) + x_m[hi_c] * w
+        py = y_m[lo_c] * (1.0 - w) + y_m[hi_c] * w
+        if (inside or exact) and np.isfinite(px) and np.isfinite(py):
+            out_x[i] = px
+            out_y[i] = py
+            out_valid[i] = True
+        if has_lo:
+            out_lo[i] = lo
+
+
+def interpolate_tracks(
+    t_ns: NDArrayInt, offsets: NDArrayInt, xy_m: NDArrayFloat, agent: NDArrayInt, q_ns: NDArrayInt, max_gap_ns: int
+) -> tuple[NDArrayFloat, np.ndarray, NDArrayInt]:
+    """Positions of agents at query times by linear interpolation on their tracks (compiled).
+
+    Args:
+        t_ns: (N,) observation times, increasing within each agent's rows.
+        offsets: (A+1,) agent a's rows are ``offsets[a]:offsets[a+1]``.
+        xy_m: (N, 2) observed positions.
+        agent: (Q,) agent of each query (-1: unknown).
+        q_ns: (Q,) query times.
+        max_gap_ns: largest gap between the bracketing observations.
+
+    Returns:
+        (Q, 2) positions (NaN where invalid), (Q,) validity and (Q,) the row at or before each query (-1 if
+        none): exactly ``replay.align._interpolate``'s.
+    """
+    q = agent.shape[0]
+    xy = np.empty((q, 2))
+    valid = np.empty(q, dtype=np.bool_)
+    lo = np.empty(q, dtype=np.int64)
+    out_x, out_y = np.empty(q), np.empty(q)
+    xy_m = np.asarray(xy_m, np.float64)
+    _interpolate_tracks(
+        np.ascontiguousarray(t_ns, np.int64), np.ascontiguousarray(offsets, np.int64),
+        np.ascontiguousarray(xy_m[:, 0]), np.ascontiguousarray(xy_m[:, 1]),
+        np.ascontiguousarray(agent, np.int64), np.ascontiguousarray(q_ns, np.int64), int(max_gap_ns),
+        out_x, out_y, valid, lo,
+    )
+    xy[:, 0] = out_x
+    xy[:, 1] = out_y
+    return xy, valid, lo
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from replay import _kernels
 from replay.model import Completeness, PredictionBatch, Tracks
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -76,6 +77,8 @@ def _interpolate(
         xy (Q, 2) with NaN where invalid, valid (Q,) bool, and the index of the observation at or before
         each query (Q,) (-1 if none).
     """
+    if _kernels.enabled():
+        return _kernels.interpolate_tracks(tracks.t_ns, tracks.offsets, tracks.xy_m, agent, q_ns, max_gap_ns)
     q = agent.shape[0]
     xy = np.full((q, 2), np.nan)
     valid = np.zeros(q, dtype=bool)

@@ -2424,7 +2424,7 @@ def _start_candidates_compiled(
     """:func:`_start_candidates` by one compiled pass over the lanes (the same pairs, order and arithmetic as
     :meth:`_MapGeometry.nearest_on_lane`'s compiled dense search)."""
     pt, ln, segi, d2, tc = _kernels.lane_candidates(
-        geo.lane_bbox, geo.seg_off, geo.seg_a, geo.seg_u, geo.seg_len, xs, order, start_xy, cap
+        geo.lane_bbox, geo.seg_off, geo.seg_a, geo.seg_u, geo.seg_len, xs, order, start_xy, cap, geo.runs()
     )
     dist = np.sqrt(d2)
     near = dist <= cap

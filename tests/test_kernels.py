@@ -319,3 +319,39 @@ def test_union_area_more_modes_than_the_kernel_takes_use_numpy() -> None:
     np.testing.assert_allclose(got, 2.0 * k)
     with pytest.raises(ValueError, match=f"K = {k} modes exceeds {_kernels.UNION_MAX_MODES}"):
         _kernels.union_area(pred, np.ones((2, k), bool), np.ones(3), np.full(3, 0.5))
+
+
+@needs_numba
+@pytest.mark.parametrize("shuffle", [False, True], ids=["steps-in-order", "queries-shuffled"])
+def test_interpolation_compiled_equals_numpy_bitwise(shuffle: bool) -> None:
+    """The alignment's interpolation: the compiled search and arithmetic give the numpy path's bits, on tracks
+    with irregular gaps (some above max_gap), exact hits, NaN positions, an agent with one row, unknown
+    agents, and queries before, inside and after each track."""
+    from replay import align
+    from replay.model import Tracks
+
+    rng = np.random.default_rng(7)
+    ids, ts, xys = [], [], []
+    for a in range(6):
+        n = 1 if a == 3 else int(rng.integers(5, 60))
+        t = np.cumsum(rng.choice([50, 100, 100, 100, 350, 100_000_000 // 1_000_000], n)) * 1_000_000 + a * 7
+        xy = rng.normal(size=(n, 2)) * 50
+        if n > 1:
+            xy[rng.integers(0, n, 2)] = np.nan
+        ids += [f"a{a}"] * n
+        ts.append(t.astype(np.int64))
+        xys.append(xy)
+    t_all = np.concatenate(ts)
+    tr = Tracks.from_rows(np.array(ids), t_all, np.concatenate(xys), np.zeros(len(ids)), np.zeros((len(ids), 2)),
+                          np.ones((len(ids), 2)), np.array(["vehicle"] * len(ids)))
+    agent = np.repeat(np.array([0, 1, 2, 3, 4, 5, -1, 2]), 80)
+    q = np.concatenate([np.sort(rng.integers(-10**9, 8 * 10**9, 80)) for _ in range(8)]).astype(np.int64)
+    q[::9] = t_all[rng.integers(0, t_all.size, q[::9].size)]  # exact hits (of any agent's times)
+    if shuffle:
+        perm = rng.permutation(q.size)
+        agent, q = agent[perm], q[perm]
+    ref, got = _Path.both(align._interpolate, tr, agent, q, 300_000_000)
+    for r, g, name in zip(ref, got, ("xy", "valid", "lo")):
+        assert r.dtype == g.dtype and r.shape == g.shape, name
+        np.testing.assert_array_equal(r.view(np.uint8), g.view(np.uint8), err_msg=name)
+    assert ref[1].sum() > 50 and (~ref[1]).sum() > 50 and (ref[2] == -1).sum() > 10  # every branch is hit
