@@ -232,7 +232,9 @@ def run_alignment(
     in one process, but for ``route_id`` (an index into its batch's routes) and float64 rounding of the Frenet
     coordinates (about 1e-14 m, a batch's make-up), which may flip the last bit of a stored float32. If a
     channel changes configuration (T, step), the ranges could name its keys differently, so the pass is
-    rerun in one process. The small channels are read the same way (:func:`replay.io.log.read_log`).
+    rerun in one process. The small channels are read the same way (:func:`replay.io.log.read_log`), and
+    that first pass spools the prediction messages it meets (:mod:`replay.io.spool`, in ``work_dir``, deleted
+    on return), so that every chunk of the log is decompressed once.
 
     Args:
         path: the MCAP log.
@@ -243,12 +245,27 @@ def run_alignment(
     Returns:
         counts per predictor and scenario, and the stored tables.
     """
-    contents = read_log(path, cfg)
-    scenario_map = ScenarioMap.load(cfg.scenario_map) if cfg.scenario_map else ScenarioMap()
     work_dir = Path(tempfile.mkdtemp(prefix="uqreplay-")) if work_dir is None else work_dir
+    spool_dir = work_dir / "spool"
+    try:
+        return _run_alignment(path, cfg, work_dir, spool_dir, progress)
+    finally:
+        shutil.rmtree(spool_dir, ignore_errors=True)
+
+
+def _run_alignment(
+    path: Path, cfg: ReadConfig, work_dir: Path, spool_dir: Path, progress: Callable[[int], None] | None
+) -> AlignmentResult:
+    # The first pass spools the prediction messages it meets (replay.io.spool); the second pass then runs on
+    # the same log-time ranges, whose spools it reads instead of the log.
+    contents = read_log(path, cfg, spool_dir=spool_dir)
+    scenario_map = ScenarioMap.load(cfg.scenario_map) if cfg.scenario_map else ScenarioMap()
     workers = cfg.workers or default_workers()
     topics = [c.topic for c in contents.prediction_channels]
-    shards = plan_time_shards(path, topics, workers) if workers > 1 and can_fork() else [(None, None)]
+    if contents.spool is not None:
+        shards = contents.spool.ranges
+    else:
+        shards = plan_time_shards(path, topics, workers) if workers > 1 and can_fork() else [(None, None)]
     merged = None
     if len(shards) > 1:
         def job(i: int, report: Callable[[int], None]) -> _RangeResult:

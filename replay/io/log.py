@@ -29,6 +29,7 @@ from replay.errors import InputError, LogFormatError, MissingChannelError
 from replay.io import autoware, native
 from replay.io.channels import ChannelInfo, channels_with, scan_channels
 from replay.io.mcap_source import ReadReport, iter_messages, read_summary
+from replay.io.spool import Spool, SpoolWriter, has_room, read_spool
 from replay.model import LaneMap, PredictionBatch, PredictorId, ScenarioTags, Tracks
 from replay.parallel import can_fork, default_workers, run_jobs
 
@@ -75,6 +76,7 @@ class LogContents:
     tags: ScenarioTags
     report: ReadReport
     warnings: list[str] = field(default_factory=list)
+    spool: Spool | None = None  # the prediction messages met by the first pass (see replay.io.spool)
 
     @property
     def tracks(self) -> Tracks:
@@ -108,7 +110,7 @@ class _Decoders:
         return dec
 
 
-def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> LogContents:
+def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True, spool_dir: Path | None = None) -> LogContents:
     """Read the channel list and the small channels of ``path``.
 
     With ``cfg.workers`` > 1, a complete summary and native small channels only, the log is read as
@@ -116,6 +118,11 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
     each spills its tracks to a file of its own, adopted here in order. The result equals a one-process read
     for a log written in time order (the usual case); rows of a log written out of order arrive in another
     order, which only changes which of two rows with the same agent and stamp is kept.
+
+    With ``spool_dir``, the prediction messages met on the way are written there, one spool per range
+    (:mod:`replay.io.spool`), for :func:`iter_prediction_batches` to read instead of the log: unless the disk
+    lacks room, the log is damaged (the second pass then reads the file and reports what it salvaged), or
+    the predictions would be read on more processes than the small channels.
 
     Raises:
         MissingChannelError: no track or no prediction channel; lists the channels found and ``--topic``.
@@ -142,13 +149,20 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
     native_only = all(c.convention != autoware.CONVENTION for c in small.values())
     workers = cfg.workers or default_workers()
     ranges = plan_time_shards(path, list(small), workers) if workers > 1 and native_only and can_fork() else [(None, None)]
+    spool_topics = _spool_topics(path, channels, ranges, workers, spool_dir)
+    spool_paths = [spool_dir / f"predictions{i:03d}.spool" for i in range(len(ranges))] if spool_topics else []
+    spool_channels: dict[int, tuple] = {}
     if len(ranges) > 1:
         # Consecutive stretches of the log on worker processes: each spills its tracks to a file of its own,
         # adopted here. (Autoware tracks are held in memory: read in one process.)
         spill_dir = Path(tempfile.mkdtemp(prefix="uqreplay-tracks-"))
         try:
             parts = run_jobs(
-                lambda i, _: _read_small(path, small, ranges[i], use_log_time, spill_dir / f"tracks{i:03d}.bin"), len(ranges)
+                lambda i, _: _read_small(
+                    path, small, ranges[i], use_log_time, spill_dir / f"tracks{i:03d}.bin",
+                    spool_topics, spool_paths[i] if spool_topics else None,
+                ),
+                len(ranges),
             )
             acc = native.TracksAccumulator.merged([p.tracks for p in parts], use_log_time=use_log_time)
         finally:
@@ -163,10 +177,22 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
                 report.warn(w)
             report.messages_read += p.messages_read
             report.truncated |= p.truncated
+            spool_channels.update(p.spool_channels)
     else:
         acc = native.TracksAccumulator(use_log_time=use_log_time, spill=True)
         aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
-        map_msgs, aw_map, tag_msgs = _read_into(path, small, None, report, acc, aw_tracks)
+        writer = SpoolWriter(spool_paths[0]) if spool_topics else None
+        try:
+            map_msgs, aw_map, tag_msgs = _read_into(path, small, None, report, acc, aw_tracks, writer, spool_topics, spool_channels)
+        finally:
+            if writer is not None:
+                writer.close()
+    spool = Spool(ranges, spool_paths, spool_channels) if spool_topics else None
+    if spool is not None and report.truncated:
+        # A damaged log: the second pass reads the file itself, and reports what it salvaged.
+        for sp in spool_paths:
+            sp.unlink(missing_ok=True)
+        spool = None
     lane_map = _load_map(path, map_msgs, aw_map, cfg, report)
     if aw_tracks.num_rows:  # Autoware tracks are held in memory: no windows
         source = TrackSource(lambda: _merge_tracks(acc.build(), aw_tracks.build()))
@@ -188,7 +214,23 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True) -> L
         tags=native.decode_scenario_tags(tag_msgs),
         report=report,
         warnings=list(report.warnings),
+        spool=spool,
     )
+
+
+def _spool_topics(
+    path: Path, channels: list[ChannelInfo], ranges: list[tuple[int | None, int | None]], workers: int, spool_dir: Path | None
+) -> frozenset[str]:
+    """The prediction topics the first pass should spool (none: the second pass reads the log)."""
+    topics = frozenset(c.topic for c in channels_with(channels, Role.PREDICTIONS))
+    if spool_dir is None or not topics:
+        return frozenset()
+    spool_dir.mkdir(parents=True, exist_ok=True)
+    if len(ranges) == 1 and workers > 1 and can_fork() and len(plan_time_shards(path, sorted(topics), workers)) > 1:
+        return frozenset()  # the predictions alone are split over processes: reading them there is faster
+    summary, _ = read_summary(path)
+    expected = sum(ci.uncompressed_size for ci in summary.chunk_indexes) if summary is not None else 4 * path.stat().st_size
+    return topics if has_room(spool_dir, expected) else frozenset()
 
 
 @dataclass
@@ -201,16 +243,30 @@ class _SmallPart:
     warnings: list[str]
     messages_read: int
     truncated: bool
+    spool_channels: dict[int, tuple]
 
 
 def _read_small(
-    path: Path, small: dict[str, ChannelInfo], time_range: tuple[int | None, int | None], use_log_time: bool, spill: Path
+    path: Path,
+    small: dict[str, ChannelInfo],
+    time_range: tuple[int | None, int | None],
+    use_log_time: bool,
+    spill: Path,
+    spool_topics: frozenset[str] = frozenset(),
+    spool_path: Path | None = None,
 ) -> _SmallPart:
-    """Read the native small channels of one log-time range (in a worker process)."""
+    """Read the native small channels of one log-time range (in a worker process), spooling the predictions
+    of ``spool_topics`` to ``spool_path``."""
     report = ReadReport(path)
     acc = native.TracksAccumulator(use_log_time=use_log_time, spill_path=spill)
-    map_msgs, _, tag_msgs = _read_into(path, small, time_range, report, acc, None)
-    return _SmallPart(acc.finish(), map_msgs, tag_msgs, report.warnings, report.messages_read, report.truncated)
+    writer = SpoolWriter(spool_path) if spool_path is not None and spool_topics else None
+    channels: dict[int, tuple] = {}
+    try:
+        map_msgs, _, tag_msgs = _read_into(path, small, time_range, report, acc, None, writer, spool_topics, channels)
+    finally:
+        if writer is not None:
+            writer.close()
+    return _SmallPart(acc.finish(), map_msgs, tag_msgs, report.warnings, report.messages_read, report.truncated, channels)
 
 
 def _read_into(
@@ -220,9 +276,17 @@ def _read_into(
     report: ReadReport,
     acc: native.TracksAccumulator,
     aw_tracks: autoware.AutowareTracks | None,
+    spool: SpoolWriter | None = None,
+    spool_topics: frozenset[str] = frozenset(),
+    spool_channels: dict[int, tuple] | None = None,
 ) -> tuple[list[native.RawMessage], tuple[str, bytes] | None, list[native.RawMessage]]:
     """Read the small channels (of ``time_range``; None: the whole file, in file order) into ``acc`` and
-    ``aw_tracks``; returns the native map messages, the latest Autoware map and the tag messages."""
+    ``aw_tracks``; returns the native map messages, the latest Autoware map and the tag messages.
+
+    With ``spool``, the messages of ``spool_topics`` met on the way are appended to it as they are, and their
+    (schema, channel) noted in ``spool_channels``: the order of a topic's messages is the one a read of that
+    topic alone gives (file order; or log time, then position in the file).
+    """
     decoders = _Decoders()
     map_msgs: list[native.RawMessage] = []
     aw_map: tuple[str, bytes] | None = None
@@ -230,7 +294,13 @@ def _read_into(
     # File order: bounded memory and no log-time merge of chunks; tracks are sorted when built, and the map
     # kept is the one with the latest log time.
     aw_map_time = -1
-    for schema, ch, msg in iter_messages(path, list(small), report, log_time_order=False, time_range=time_range):
+    topics = list(small) + (sorted(spool_topics) if spool is not None else [])
+    for schema, ch, msg in iter_messages(path, topics, report, log_time_order=False, time_range=time_range):
+        if spool is not None and ch.topic in spool_topics:
+            spool.append(ch.id, msg.log_time, msg.data)
+            if ch.id not in spool_channels:
+                spool_channels[ch.id] = (schema, ch)
+            continue
         info = small[ch.topic]
         if info.convention == autoware.CONVENTION:
             dec = decoders.get(schema, ch)
@@ -403,7 +473,12 @@ def iter_prediction_batches(
         return keys[bk]
 
     whole = time_range is None or time_range == (None, None)
-    messages = iter_messages(contents.path, list(pred), report, log_time_order=False, time_range=None if whole else time_range)
+    spooled = contents.spool.path_for(time_range) if contents.spool is not None else None
+    if spooled is not None:
+        report.reader = "spool of the first pass"
+        messages = _spooled_messages(spooled, contents.spool, set(pred), report)
+    else:
+        messages = iter_messages(contents.path, list(pred), report, log_time_order=False, time_range=None if whole else time_range)
     for schema, ch, msg in messages:
         info = pred[ch.topic]
         if info.convention == autoware.CONVENTION:
@@ -428,6 +503,15 @@ def iter_prediction_batches(
     for bk, buf in buffers.items():
         if buf:
             yield pred[bk[0]], flush(bk)
+
+
+def _spooled_messages(path: Path, spool: Spool, topics: set[str], report: ReadReport) -> Iterator[tuple]:
+    """(schema, channel, message) of ``topics`` from a spool file, as :func:`iter_messages` yields them."""
+    for channel_id, msg in read_spool(path):
+        schema, ch = spool.channels[channel_id]
+        if ch.topic in topics:
+            report.messages_read += 1
+            yield schema, ch, msg
 
 
 def require_nonempty(channel: ChannelInfo, n_instances: int) -> None:

@@ -1,0 +1,117 @@
+"""The first pass's spool of prediction messages: its file format, and a pass that reads it gives the tables
+of a pass that reads the log twice, on one process and on two, on whole and on truncated logs."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from replay.config import ReadConfig
+from replay.io import log as log_mod
+from replay.io.aligned_store import store_parts
+from replay.io.spool import SpoolWriter, has_room, read_spool
+from replay.parallel import can_fork
+from replay.pipeline import run_alignment
+
+PRED_TOPICS = {"/prediction/v1", "/prediction/v2"}
+
+
+def test_spool_round_trip_and_a_cut_file_is_an_error(tmp_path: Path) -> None:
+    path = tmp_path / "p.spool"
+    w = SpoolWriter(path)
+    recs = [(3, -5, b""), (1, 2**62, b"x" * 100_000), (65535, 0, b'{"a": 1}')]
+    for r in recs:
+        w.append(*r)
+    w.close()
+    assert w.messages == 3
+    assert [(c, m.log_time, m.data) for c, m in read_spool(path)] == recs
+    assert path.stat().st_size == 3 * 14 + 100_008
+    path.write_bytes(path.read_bytes()[:-3])
+    with pytest.raises(ValueError, match=r"p\.spool: spool file ends inside a message of channel 65535"):
+        list(read_spool(path))
+    path.write_bytes(path.read_bytes()[:20])
+    with pytest.raises(ValueError, match="ends inside a record header"):
+        list(read_spool(path))
+
+
+def test_room_needs_twice_the_spool_and_a_reserve(tmp_path: Path) -> None:
+    assert has_room(tmp_path, 1 << 20)
+    assert not has_room(tmp_path, 1 << 60)
+    assert not has_room(tmp_path / "missing", 1)
+
+
+def _tables(result) -> dict[str, pa.Table]:
+    return {k: pa.concat_tables([pq.read_table(p) for p in store_parts(v)]) for k, v in result.stores.items()}
+
+
+def _assert_same_table(a: pa.Table, b: pa.Table, key: str) -> None:
+    """Every column equal, floats bit for bit (NaN included)."""
+    assert a.schema == b.schema and a.num_rows == b.num_rows, key
+    for name in a.column_names:
+        x, y = a.column(name).combine_chunks(), b.column(name).combine_chunks()
+        while pa.types.is_list(x.type) or pa.types.is_fixed_size_list(x.type):
+            x, y = x.flatten(), y.flatten()
+        if pa.types.is_floating(x.type):
+            xa, ya = x.to_numpy(zero_copy_only=False), y.to_numpy(zero_copy_only=False)
+            np.testing.assert_array_equal(xa.view(np.uint8), ya.view(np.uint8), err_msg=f"{key}: {name}")
+        else:
+            assert x.equals(y), f"{key}: {name}"
+
+
+def _spy_reads(monkeypatch: pytest.MonkeyPatch) -> list[set[str]]:
+    """Record the topic set of every read of the log."""
+    calls: list[set[str]] = []
+    real = log_mod.iter_messages
+
+    def spy(path, topics, *a, **k):  # noqa: ANN001, ANN202
+        calls.append(set(topics))
+        return real(path, topics, *a, **k)
+
+    monkeypatch.setattr(log_mod, "iter_messages", spy)
+    return calls
+
+
+@pytest.mark.parametrize(
+    "workers",
+    [1, pytest.param(2, marks=pytest.mark.skipif(not can_fork(), reason="worker processes are forked"))],
+    ids=["one-process", "two-processes"],
+)
+def test_a_pass_on_the_spool_equals_a_pass_on_the_log(demo_log: Path, tmp_path: Path, monkeypatch, workers: int) -> None:
+    """Every column of every table (route_id too: the same ranges, batches and order), the counts and the
+    warnings are those of the pass that reads the predictions from the log; the log is read once, and the
+    spool is gone afterwards."""
+    monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
+    calls = _spy_reads(monkeypatch)
+    spooled = run_alignment(demo_log, ReadConfig(workers=workers), work_dir=tmp_path / "a")
+    assert len(calls) == 1 and PRED_TOPICS < calls[0]  # one read (per range), of the small channels and the predictions
+    assert not (tmp_path / "a" / "spool").exists()
+    assert mp.active_children() == []
+    calls.clear()
+    monkeypatch.setattr(log_mod, "has_room", lambda *a, **k: False)
+    reread = run_alignment(demo_log, ReadConfig(workers=workers), work_dir=tmp_path / "b")
+    assert calls[-1] == PRED_TOPICS  # without room for the spool, the second pass reads the log
+    a, b = _tables(spooled), _tables(reread)
+    assert sorted(a) == sorted(b) == ["simnet@v1", "simnet@v2"]
+    for key in a:
+        assert a[key].num_rows > 2000
+        assert len(store_parts(spooled.stores[key])) == workers
+        _assert_same_table(a[key], b[key], key)
+    assert spooled.counts == reread.counts and spooled.warnings == reread.warnings
+
+
+def test_a_truncated_log_is_not_spooled_and_the_second_pass_reports_its_salvage(demo_log: Path, tmp_path: Path, monkeypatch) -> None:
+    cut = tmp_path / "cut.mcap"
+    data = demo_log.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    calls = _spy_reads(monkeypatch)
+    res = run_alignment(cut, ReadConfig(workers=1), work_dir=tmp_path / "w")
+    assert calls[-1] == PRED_TOPICS  # the predictions were read from the log, not from a spool
+    salvage = [w for w in res.warnings if "salvaged" in w]
+    assert any("of /prediction/v1, /prediction/v2 from the complete chunks" in w for w in salvage), salvage
+    assert sum(c.total("complete") for c in res.counts.values()) > 1000
+    assert not (tmp_path / "w" / "spool").exists()
