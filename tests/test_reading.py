@@ -198,3 +198,33 @@ def test_input_is_never_modified(tiny_log, tmp_path):
     shutil.copy(tiny_log, copy)
     read_log(copy, ReadConfig())
     assert copy.read_bytes() == before
+
+
+def test_stacking_pads_k_with_nan_and_a_false_mask_and_constant_k_is_the_same_grid() -> None:
+    """Stacked messages: instance i's mode m is flat row (sum of earlier K) + m, widened to float64; missing
+    modes are NaN with probability 0 and a False mask. A batch where every K is equal takes the direct path,
+    which must give the same arrays as the padded path for the same rows."""
+    from replay.io import native
+    from replay.model import PredictorId
+
+    rng = np.random.default_rng(3)
+
+    def part(nm: list[int], t0: int) -> native.DecodedPredictions:
+        tot = sum(nm)
+        return native.DecodedPredictions(
+            PredictorId("p", "1"), 0.1, 1, t0, t0 + 1, [f"a{i}" for i in range(len(nm))], np.array(nm),
+            rng.random(tot).astype(np.float32), rng.normal(size=(tot, 4, 2)).astype(np.float32),
+        )
+
+    same = [part([3, 3], 10), part([3], 20)]
+    mixed = [*same, part([1, 2], 30)]
+    a = native.stack_predictions(same, "/p")
+    b = native.stack_predictions(mixed, "/p")
+    assert a.xy_m.shape == (3, 3, 4, 2) and b.xy_m.shape == (5, 3, 4, 2) and a.xy_m.dtype == np.float64
+    np.testing.assert_array_equal(a.xy_m, b.xy_m[:3])
+    np.testing.assert_array_equal(a.mode_prob, b.mode_prob[:3])
+    assert a.mode_mask.all() and b.mode_mask.tolist()[3:] == [[True, False, False], [True, True, False]]
+    np.testing.assert_array_equal(a.xy_m[1, 2], same[0].xy_m[5].astype(np.float64))  # instance 1, mode 2
+    np.testing.assert_array_equal(b.xy_m[4, 1], mixed[2].xy_m[2].astype(np.float64))
+    assert np.isnan(b.xy_m[3, 1:]).all() and b.mode_prob[3, 1:].tolist() == [0.0, 0.0]
+    assert a.t0_ns.tolist() == [10, 10, 20] and a.agent_id.tolist() == ["a0", "a1", "a0"]
