@@ -115,3 +115,43 @@ def test_a_truncated_log_is_not_spooled_and_the_second_pass_reports_its_salvage(
     assert any("of /prediction/v1, /prediction/v2 from the complete chunks" in w for w in salvage), salvage
     assert sum(c.total("complete") for c in res.counts.values()) > 1000
     assert not (tmp_path / "w" / "spool").exists()
+
+
+def test_a_spool_that_cannot_be_written_falls_back_to_reading_the_log(demo_log: Path, tmp_path: Path, monkeypatch) -> None:
+    """The disk fills up while the spool is written: the spool is deleted, the pass reads the predictions
+    from the log, and the tables are those of a pass without a spool."""
+    from replay.io import spool as spool_mod
+
+    class Full:
+        def __init__(self, f) -> None:  # noqa: ANN001
+            self.f, self.n = f, 0
+
+        def write(self, b: bytes) -> int:
+            self.n += 1
+            if self.n > 40:
+                raise OSError(28, "No space left on device")
+            return self.f.write(b)
+
+        def close(self) -> None:
+            self.f.close()
+
+    real_init = spool_mod.SpoolWriter.__init__
+    written: list[spool_mod.SpoolWriter] = []
+
+    def init(self, path: Path) -> None:  # noqa: ANN001
+        real_init(self, path)
+        self._f = Full(self._f)
+        written.append(self)
+
+    monkeypatch.setattr(spool_mod.SpoolWriter, "__init__", init)
+    calls = _spy_reads(monkeypatch)
+    full = run_alignment(demo_log, ReadConfig(workers=1), work_dir=tmp_path / "a")
+    assert written and written[0].failed and written[0].messages == 20 and not written[0].path.exists()
+    assert calls[-1] == PRED_TOPICS
+    monkeypatch.setattr(spool_mod.SpoolWriter, "__init__", real_init)
+    monkeypatch.setattr(log_mod, "has_room", lambda *a, **k: False)
+    plain = run_alignment(demo_log, ReadConfig(workers=1), work_dir=tmp_path / "b")
+    a, b = _tables(full), _tables(plain)
+    for key in a:
+        _assert_same_table(a[key], b[key], key)
+    assert full.counts == plain.counts and full.warnings == plain.warnings

@@ -152,6 +152,7 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True, spoo
     spool_topics = _spool_topics(path, channels, ranges, workers, spool_dir)
     spool_paths = [spool_dir / f"predictions{i:03d}.spool" for i in range(len(ranges))] if spool_topics else []
     spool_channels: dict[int, tuple] = {}
+    spool_failed = False
     if len(ranges) > 1:
         # Consecutive stretches of the log on worker processes: each spills its tracks to a file of its own,
         # adopted here. (Autoware tracks are held in memory: read in one process.)
@@ -178,6 +179,7 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True, spoo
             report.messages_read += p.messages_read
             report.truncated |= p.truncated
             spool_channels.update(p.spool_channels)
+            spool_failed |= p.spool_failed
     else:
         acc = native.TracksAccumulator(use_log_time=use_log_time, spill=True)
         aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
@@ -187,9 +189,11 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True, spoo
         finally:
             if writer is not None:
                 writer.close()
+                spool_failed = writer.failed
     spool = Spool(ranges, spool_paths, spool_channels) if spool_topics else None
-    if spool is not None and report.truncated:
-        # A damaged log: the second pass reads the file itself, and reports what it salvaged.
+    if spool is not None and (report.truncated or spool_failed):
+        # A damaged log: the second pass reads the file itself, and reports what it salvaged. (Or a spool
+        # could not be written: the second pass reads the log.)
         for sp in spool_paths:
             sp.unlink(missing_ok=True)
         spool = None
@@ -244,6 +248,7 @@ class _SmallPart:
     messages_read: int
     truncated: bool
     spool_channels: dict[int, tuple]
+    spool_failed: bool
 
 
 def _read_small(
@@ -266,7 +271,8 @@ def _read_small(
     finally:
         if writer is not None:
             writer.close()
-    return _SmallPart(acc.finish(), map_msgs, tag_msgs, report.warnings, report.messages_read, report.truncated, channels)
+    failed = writer is not None and writer.failed
+    return _SmallPart(acc.finish(), map_msgs, tag_msgs, report.warnings, report.messages_read, report.truncated, channels, failed)
 
 
 def _read_into(

@@ -32,20 +32,49 @@ class SpooledMessage(NamedTuple):
 
 
 class SpoolWriter:
-    """Appends the prediction messages of one log-time range to a spool file."""
+    """Appends the prediction messages of one log-time range to a spool file.
+
+    A spool only saves time: if the file cannot be written (the disk fills up), the writer deletes it, sets
+    :attr:`failed` and ignores the rest, and the second pass reads the log instead.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._f = path.open("wb", buffering=_BUFFER)
         self.messages = 0
+        self.failed = False
+        try:
+            self._f = path.open("wb", buffering=_BUFFER)
+        except OSError:
+            self._fail()
 
     def append(self, channel_id: int, log_time: int, data: bytes) -> None:
-        self._f.write(_HEADER.pack(channel_id, log_time, len(data)))
-        self._f.write(data)
+        if self.failed:
+            return
+        try:
+            self._f.write(_HEADER.pack(channel_id, log_time, len(data)))
+            self._f.write(data)
+        except OSError:
+            self._fail()
+            return
         self.messages += 1
 
     def close(self) -> None:
-        self._f.close()
+        if self.failed:
+            return
+        try:
+            self._f.close()
+        except OSError:
+            self._fail()
+
+    def _fail(self) -> None:
+        self.failed = True
+        f = getattr(self, "_f", None)
+        if f is not None:
+            try:
+                f.close()
+            except OSError:
+                pass
+        self.path.unlink(missing_ok=True)
 
 
 def read_spool(path: Path) -> Iterator[tuple[int, SpooledMessage]]:
