@@ -85,9 +85,13 @@ elif mode == "pipeline":
     timed(F, "select_routes", "route selection")
     timed(F, "_project_core", "projection")
     timed(P.frenet, "frenet_errors", "frenet total")
-    timed(S.AlignedWriter, "write", "parquet spill")
-    # The Parquet encode-and-write alone, inside the spill (the rest of it: float32 casts, padding, Arrow arrays).
-    timed(S.pq.ParquetWriter, "write_table", "parquet write_table")
+    timed(S.AlignedWriter, "write", "table spill")
+    # The file write alone (on the writing thread), inside the spill (the rest of it: float32 casts, padding,
+    # Arrow arrays). Older trees wrote Parquet through pyarrow.parquet.ParquetWriter.write_table.
+    if hasattr(S, "_write_table"):
+        timed(S, "_write_table", "table write")
+    else:
+        timed(S.pq.ParquetWriter, "write_table", "table write")
     if os.environ.get("UQREPLAY_BENCH_NO_SPILL") == "1":
         # The definition, read + decode + align + Frenet (+ classification): no table is written.
         S.AlignedWriter.write = lambda self, aligned, keep=None: None

@@ -2,7 +2,7 @@
 
 The streaming pass reads the small channels into memory, then streams every prediction channel in
 batches through alignment, Frenet projection and scenario classification, and spills the aligned
-instances to one Parquet table per predictor. Memory is bounded by a batch, not by the log.
+instances to one table per predictor (Arrow IPC files, :mod:`replay.io.aligned_store`). Memory is bounded by a batch, not by the log.
 """
 
 from __future__ import annotations
@@ -239,7 +239,7 @@ def run_alignment(
     Args:
         path: the MCAP log.
         cfg: reading configuration.
-        work_dir: where the per-predictor Parquet tables go (a new temporary folder if None).
+        work_dir: where the per-predictor tables go (a new temporary folder if None).
         progress: called with the number of instances processed, for a progress bar.
 
     Returns:
@@ -302,7 +302,7 @@ def _run_alignment(
 def _merge_ranges(parts: list[_RangeResult], work_dir: Path) -> _RangeResult | None:
     """One result from the time ranges' results (in time order); None if a channel's keys are ambiguous.
 
-    A key's table is its one part moved to ``work_dir``, or a directory of its parts (``part-000.parquet``,
+    A key's table is its one part moved to ``work_dir``, or a directory of its parts (``part-000.arrow``,
     ...), read as one table by :mod:`replay.io.aligned_store`.
     """
     config_of: dict[str, tuple] = {}
@@ -336,7 +336,7 @@ def _merge_ranges(parts: list[_RangeResult], work_dir: Path) -> _RangeResult | N
 class _PredictorStore:
     """The aligned table of one predictor key, robust to a mode count K that varies between batches.
 
-    Batches go to one Parquet part per distinct K (each padded to its own K). On close the parts become the
+    Batches go to one table part per distinct K (each padded to its own K). On close the parts become the
     table (:func:`replay.io.aligned_store.assemble_parts`): one file with a constant K (the usual case), else a
     directory of the parts in order of K, read as one table padded with NaN (and a False mode mask) to the
     largest K. T, step_s and first_step are fixed per key: the reader gives every configuration its own key.
@@ -345,7 +345,7 @@ class _PredictorStore:
     def __init__(self, work_dir: Path, key: str, first: PredictionBatch) -> None:
         safe = "".join(ch if ch.isalnum() or ch in "-_.@" else "_" for ch in key)
         work_dir.mkdir(parents=True, exist_ok=True)
-        self.path = work_dir / f"{safe}.parquet"
+        self.path = work_dir / f"{safe}.arrow"
         self._stem = work_dir / safe
         self._base = StoreMeta(key, first.num_modes, first.num_steps, first.step_s, first.first_step)
         self._parts: dict[int, AlignedWriter] = {}
@@ -356,7 +356,7 @@ class _PredictorStore:
         k = aligned.predictions.num_modes
         if k not in self._parts:
             meta = dataclasses.replace(self._base, num_modes=k)
-            self._parts[k] = AlignedWriter(self._stem.with_name(f"{self._stem.name}.K{k}.parquet"), meta)
+            self._parts[k] = AlignedWriter(self._stem.with_name(f"{self._stem.name}.K{k}.arrow"), meta)
         self._parts[k].write(aligned, keep=keep)
 
     def close(self) -> None:

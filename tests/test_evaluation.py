@@ -17,7 +17,7 @@ import pytest
 from replay import evaluation, metrics
 from replay.config import ReadConfig
 from replay.evaluation import CalibrationConfig, Instances, evaluate, measure, point_metrics, reliability_by_scenario
-from replay.io.aligned_store import iter_rows, iter_rows_bounded, read_columns, read_complete
+from replay.io.aligned_store import iter_rows, read_columns, read_complete
 from replay.pipeline import INSTANCE_COLUMNS, concat_instances, load_instances, run_alignment
 from replay.reliability import RiskConfig
 
@@ -208,14 +208,30 @@ def test_read_complete_equals_read_columns_in_any_batch_size(tiny_store) -> None
             assert np.array_equal(got[name], ref[name], equal_nan=got[name].dtype.kind == "f"), name
 
 
-def test_bounded_rows_are_the_same_batches(tiny_store) -> None:
+def test_rows_come_in_batches_of_the_asked_size_across_the_files_record_batches(tmp_path) -> None:
+    """The table's record batches (one per written batch) are cut and joined: every batch but the last has
+    exactly batch_size rows, and together they are the whole table in order."""
+    import pyarrow as pa
+    import pyarrow.ipc as ipc
+    from logs import tiny_messages
+
+    from replay.io.native_writer import write_messages
+
+    log = tmp_path / "tiny.mcap"
+    write_messages(log, tiny_messages())
+    store = next(iter(run_alignment(log, ReadConfig(workers=1, batch_messages=2), work_dir=tmp_path).stores.values()))
+    with pa.OSFile(str(store)) as f:
+        sizes = [ipc.open_file(f).get_batch(i).num_rows for i in range(ipc.open_file(f).num_record_batches)]
+    assert len(sizes) > 3 and len(set(sizes)) >= 1
     cols = ["t0_ns", "agent_id", "err_sd_m", "pred_xy_m", "completeness"]
-    a = list(iter_rows(tiny_store, cols, batch_size=5))
-    b = list(iter_rows_bounded(tiny_store, cols, batch_size=5))
-    assert len(a) == len(b) > 1
-    for x, y in zip(a, b):
+    whole = read_columns(store, cols, filter_complete=False)
+    n = whole["t0_ns"].size
+    for size in (5, 7, n + 3):
+        got = list(iter_rows(store, cols, batch_size=size))
+        assert [b["t0_ns"].size for b in got] == [size] * (n // size) + ([n % size] if n % size else [])
         for c in cols:
-            assert np.array_equal(x[c], y[c], equal_nan=x[c].dtype.kind == "f"), c
+            joined = np.concatenate([b[c] for b in got])
+            assert np.array_equal(joined, whole[c], equal_nan=joined.dtype.kind == "f"), c
 
 
 def test_concat_instances_keeps_dtypes_and_order(inst: Instances) -> None:

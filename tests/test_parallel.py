@@ -112,7 +112,7 @@ def test_two_processes_give_the_one_process_tables(demo_log, tmp_path, monkeypat
     assert mp.active_children() == []
     for key in one.stores:
         assert one.stores[key].is_file() and two.stores[key].is_dir()
-        assert [p.name for p in store_parts(two.stores[key])] == ["part-000.parquet", "part-001.parquet"]
+        assert [p.name for p in store_parts(two.stores[key])] == ["part-000.arrow", "part-001.arrow"]
         assert read_meta(two.stores[key]) == read_meta(one.stores[key]) == two.metas[key]
         assert one.counts[key] == two.counts[key]
         a = read_columns(one.stores[key], ["t0_ns", "agent_id", "err_sd_m", "pred_sd_m", "gt_xy_m", "mode_prob", "scenario", "route_id"], filter_complete=False)
@@ -145,10 +145,10 @@ def test_a_directory_of_parts_with_different_k_reads_as_one_table_padded(tmp_pat
         return Aligned(batch, np.arange(b), rng.normal(size=(b, t, 2)), np.ones((b, t), bool), np.zeros(b, np.int64),
                        np.zeros(b, np.int64), sd, np.zeros((b, t, 2)), sd, np.zeros(b, np.int64))
 
-    store = tmp_path / "p@1.parquet"
+    store = tmp_path / "p@1.arrow"
     store.mkdir()
     for i, k in enumerate((3, 2)):
-        w = AlignedWriter(store / f"part-{i:03d}.parquet", StoreMeta("p@1", k, 3, 0.1, 1))
+        w = AlignedWriter(store / f"part-{i:03d}.arrow", StoreMeta("p@1", k, 3, 0.1, 1))
         w.write(aligned(k, 100 * i))
         w.close()
     assert read_meta(store).num_modes == 3

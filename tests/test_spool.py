@@ -8,12 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 
 from replay.config import ReadConfig
 from replay.io import log as log_mod
-from replay.io.aligned_store import store_parts
+from replay.io.aligned_store import read_arrow, store_parts
 from replay.io.spool import SpoolWriter, has_room, read_spool
 from replay.parallel import can_fork
 from replay.pipeline import run_alignment
@@ -46,7 +45,7 @@ def test_room_needs_twice_the_spool_and_a_reserve(tmp_path: Path) -> None:
 
 
 def _tables(result) -> dict[str, pa.Table]:
-    return {k: pa.concat_tables([pq.read_table(p) for p in store_parts(v)]) for k, v in result.stores.items()}
+    return {k: read_arrow(v) for k, v in result.stores.items()}
 
 
 def _assert_same_table(a: pa.Table, b: pa.Table, key: str) -> None:

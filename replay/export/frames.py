@@ -14,7 +14,7 @@ import numpy as np
 
 from replay import metrics
 from replay.evaluation import Evaluation
-from replay.io.aligned_store import iter_rows_bounded, read_meta
+from replay.io.aligned_store import iter_rows, read_meta
 from replay.model import SCENARIO_LABELS, Completeness
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -129,7 +129,7 @@ def iter_annotated(store, evaluation: Evaluation, alpha: float, batch_size: int 
     crit = np.array([evaluation.reliability[(lbl, alpha)].critical.step for lbl in labels], dtype=np.int64)
     test_idx = evaluation.split.test_idx
     complete_seen = 0
-    for rows in iter_rows_bounded(store, _COLUMNS, batch_size=batch_size):  # no read-ahead: memory of a batch
+    for rows in iter_rows(store, _COLUMNS, batch_size=batch_size):  # a record batch at a time: memory of a batch
         sc = rows["scenario"].astype(np.int64)
         n = sc.shape[0]
         complete = rows["completeness"] == Completeness.COMPLETE

@@ -1,8 +1,13 @@
-"""Spill aligned instances to Parquet, one file per predictor, and read them back in batches.
+"""Spill aligned instances to Arrow IPC files, one per predictor, and read them back in batches.
 
 The aligned table (one row per instance, fixed-size float32 list columns) is the hinge between the
 streaming pass and the stages after it: calibration reads only the columns it needs, exporters stream it
 back batch by batch, and several logs' tables can be calibrated together. Memory stays bounded by a batch.
+
+The files are Arrow IPC (the Feather v2 format: ``pyarrow.ipc.open_file``, ``pandas.read_feather``,
+``polars.read_ipc``), uncompressed. DESIGN.md names Parquet for this table, with the schema used here. The
+tables are the run's temporary files, and IPC writes them about 3x faster than Parquet (1.5 against 0.45 GB/s
+for the pass's batches) and reads them back with no decoding (see docs/performance.md).
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
+import pyarrow.ipc as ipc
 
 from replay.errors import LogFormatError
 from replay.model import Aligned
@@ -37,8 +42,7 @@ _SCALAR_COLUMNS = ("t0_ns", "log_time_ns", "agent_id", "agent_index", "scenario"
 
 
 def _fixed_list(values: np.ndarray, n: int) -> pa.FixedSizeListArray:
-    # Non-nullable items and lists: Parquet then writes no definition levels (NaN is a value, not a null),
-    # which makes writing ~25 % and reading ~3x faster.
+    # Non-nullable items and lists (NaN is a value, not a null): no validity bitmaps to write or check.
     flat = np.ascontiguousarray(values).reshape(-1)
     item = pa.from_numpy_dtype(flat.dtype)
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=item), type=pa.list_(pa.field("item", item, nullable=False), n))
@@ -50,7 +54,7 @@ _POOL: list[ThreadPoolExecutor] = []
 def _write_pool() -> ThreadPoolExecutor:
     """The one background thread that writes every table, in submission order."""
     if not _POOL:
-        _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet"))
+        _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="tables"))
     return _POOL[0]
 
 
@@ -69,14 +73,20 @@ class StoreMeta:
     first_step: int
 
 
+def _write_table(writer: ipc.RecordBatchFileWriter, table: pa.Table) -> None:
+    """Append ``table`` to an open table file (on the writing thread)."""
+    writer.write_table(table)
+
+
 class AlignedWriter:
-    """Appends :class:`Aligned` batches of one predictor to a Parquet file."""
+    """Appends :class:`Aligned` batches of one predictor to an Arrow IPC file."""
 
     def __init__(self, path: Path, meta: StoreMeta) -> None:
         self.path = path
         self.meta = meta
         self.rows = 0
-        self._writer: pq.ParquetWriter | None = None
+        self._sink: pa.OSFile | None = None
+        self._writer: ipc.RecordBatchFileWriter | None = None
         self._pending: Future | None = None
 
     def write(self, aligned: Aligned, keep: np.ndarray | None = None) -> None:
@@ -142,15 +152,14 @@ class AlignedWriter:
                 b"uqreplay.first_step": str(self.meta.first_step).encode(),
             }
             # No compression: float32 coordinates are noise to lz4 (it saved 10 % of the size for ~15 % more
-            # write and read time); dictionaries only for the agent ids, no statistics.
-            self._writer = pq.ParquetWriter(
-                self.path, table.schema.with_metadata(meta), compression="none",
-                use_dictionary=["agent_id"], write_statistics=False,
-            )
-        # Encoding and writing run on a background thread (pyarrow releases the GIL) while the pass aligns
-        # the next batch; one table per writer is in flight, so memory stays bounded by a batch.
+            # write and read time).
+            self._schema = table.schema.with_metadata(meta)
+            self._sink = pa.OSFile(str(self.path), "wb")
+            self._writer = ipc.new_file(self._sink, self._schema)
+        # Writing runs on a background thread (pyarrow releases the GIL) while the pass aligns the next
+        # batch; one table per writer is in flight, so memory stays bounded by a batch.
         self._wait()
-        self._pending = _write_pool().submit(self._writer.write_table, table.replace_schema_metadata(self._writer.schema.metadata))
+        self._pending = _write_pool().submit(_write_table, self._writer, table.replace_schema_metadata(self._schema.metadata))
         self.rows += sel.size
 
     def _wait(self) -> None:
@@ -164,16 +173,21 @@ class AlignedWriter:
         try:
             self._wait()
         finally:
-            if self._writer is not None:
-                self._writer.close()
+            try:
+                if self._writer is not None:
+                    self._writer.close()
+            finally:
                 self._writer = None
+                if self._sink is not None:
+                    self._sink.close()
+                    self._sink = None
 
 
-PART_GLOB = "part-*.parquet"
+PART_GLOB = "part-*.arrow"
 
 
 def store_parts(path: Path) -> list[Path]:
-    """The Parquet files of a stored table: the file itself, or a directory's ``part-*.parquet`` in order.
+    """The files of a stored table: the file itself, or a directory's ``part-*.arrow`` in order.
 
     A pass run on several processes writes one part per process and time range (see
     :func:`replay.pipeline.run_alignment`); readers see the parts as one table, in order.
@@ -188,18 +202,19 @@ def store_parts(path: Path) -> list[Path]:
 
 def assemble_parts(files: Sequence[Path], dest: Path) -> Path:
     """Make ``files`` (parts of one table, in order) the table ``dest``: the file itself if there is one, else
-    a directory of ``part-NNN.parquet`` (moved, not copied). Returns ``dest``."""
+    a directory of ``part-NNN.arrow`` (moved, not copied). Returns ``dest``."""
     if len(files) == 1:
         files[0].replace(dest)
         return dest
     dest.mkdir()
     for i, f in enumerate(files):
-        f.replace(dest / f"part-{i:03d}.parquet")
+        f.replace(dest / f"part-{i:03d}.arrow")
     return dest
 
 
 def _read_part_meta(path: Path) -> StoreMeta:
-    md = pq.read_schema(path).metadata
+    with pa.OSFile(str(path)) as f:
+        md = ipc.open_file(f).schema.metadata
     return StoreMeta(
         predictor=md[b"uqreplay.predictor"].decode(),
         num_modes=int(md[b"uqreplay.num_modes"]),
@@ -234,7 +249,7 @@ def _to_numpy(batch: pa.RecordBatch, meta: StoreMeta) -> dict[str, np.ndarray]:
         col = batch.column(name)
         if name in _ARRAY_COLUMNS:
             shape, dtype = _ARRAY_COLUMNS[name]
-            flat = col.values.to_numpy(zero_copy_only=False)
+            flat = col.flatten().to_numpy(zero_copy_only=False)  # flatten: a sliced list's own values
             out[name] = flat.reshape((n, *shape(meta.num_modes, meta.num_steps))).astype(dtype, copy=False)
         elif name == "agent_id":
             out[name] = np.asarray(col.to_pylist(), dtype=str)
@@ -244,25 +259,10 @@ def _to_numpy(batch: pa.RecordBatch, meta: StoreMeta) -> dict[str, np.ndarray]:
 
 
 def iter_rows(path: Path, columns: Sequence[str] | None = None, batch_size: int = 4096) -> Iterator[dict[str, np.ndarray]]:
-    """Stream a stored table back as dicts of (n, ...) numpy arrays; ``err_sd_m`` is derived on the fly."""
-    return _iter_rows(path, columns, batch_size, pre_buffer=True)
+    """Stream a stored table back as dicts of (n, ...) numpy arrays; ``err_sd_m`` is derived on the fly.
 
-
-def iter_rows_bounded(
-    path: Path, columns: Sequence[str] | None = None, batch_size: int = 4096
-) -> Iterator[dict[str, np.ndarray]]:
-    """:func:`iter_rows` (the same batches, the same values) with memory bounded by a batch.
-
-    pyarrow's default read-ahead (``pre_buffer``) fetches the selected columns of every row group before
-    the first batch: with it, a pass over a 150 MB table holds about 200 MB in Arrow's memory pool, a size
-    that grows with the log. Here each part is read without it, a few row groups at a time.
+    Memory is bounded by a batch: each file is read record batch by record batch, only the selected columns.
     """
-    return _iter_rows(path, columns, batch_size, pre_buffer=False)
-
-
-def _iter_rows(
-    path: Path, columns: Sequence[str] | None, batch_size: int, pre_buffer: bool
-) -> Iterator[dict[str, np.ndarray]]:
     k = read_meta(path).num_modes
     wanted = None if columns is None else list(columns)
     stored = None
@@ -270,7 +270,7 @@ def _iter_rows(
         stored = list(dict.fromkeys(c for w in wanted for c in _DERIVED.get(w, (w,))))
     for part in store_parts(path):
         meta = _read_part_meta(part)
-        for batch in pq.ParquetFile(part, pre_buffer=pre_buffer).iter_batches(batch_size=batch_size, columns=stored):
+        for batch in _part_batches(part, stored, batch_size):
             out = _to_numpy(batch, meta)
             if meta.num_modes < k:
                 out = _pad_modes(out, k)
@@ -279,6 +279,49 @@ def _iter_rows(
             if wanted is not None:
                 out = {c: out[c] for c in wanted}
             yield out
+
+
+def _part_batches(part: Path, columns: list[str] | None, batch_size: int) -> Iterator[pa.RecordBatch]:
+    """The rows of one table file in batches of ``batch_size`` (the last one shorter), of ``columns`` only.
+
+    The file's record batches (one per written batch of the pass) are read one at a time, only the selected
+    columns, and cut and joined into batches of exactly ``batch_size`` rows (as Parquet's reader gave them).
+    """
+    with pa.OSFile(str(part)) as source:
+        reader = ipc.open_file(source)
+        names = reader.schema.names
+        if columns is not None:
+            fields = [names.index(c) for c in columns if c in names]
+            missing = [c for c in columns if c not in names]
+            if missing:
+                raise LogFormatError(f"{part}: the aligned table has no column {', '.join(missing)}")
+            reader = ipc.open_file(source, options=ipc.IpcReadOptions(included_fields=fields))
+        pending: list[pa.RecordBatch] = []
+        rows = 0
+        for i in range(reader.num_record_batches):
+            b = reader.get_batch(i)
+            if b.num_rows == 0:
+                continue
+            pending.append(b)
+            rows += b.num_rows
+            while rows >= batch_size:
+                joined = pa.Table.from_batches(pending)
+                yield joined.slice(0, batch_size).combine_chunks().to_batches()[0]
+                rest = joined.slice(batch_size)
+                pending = rest.to_batches() if rest.num_rows else []
+                rows -= batch_size
+        if rows:
+            yield pa.Table.from_batches(pending).combine_chunks().to_batches()[0]
+
+
+def read_arrow(path: Path, columns: Sequence[str] | None = None) -> pa.Table:
+    """A stored table (every part, in order) as one Arrow table, as written (no padding of K, no ``err_sd_m``)."""
+    tables = []
+    for part in store_parts(path):
+        with pa.OSFile(str(part)) as src:
+            t = ipc.open_file(src).read_all()
+        tables.append(t if columns is None else t.select(list(columns)))
+    return pa.concat_tables(tables) if len(tables) > 1 else tables[0]
 
 
 def read_columns(path: Path, columns: Sequence[str], filter_complete: bool = True) -> dict[str, np.ndarray]:
@@ -314,11 +357,11 @@ def read_complete(path: Path, columns: Sequence[str], batch_size: int = 1024) ->
         ``{column: (n_complete, ...) array}``.
     """
     wanted = list(dict.fromkeys(columns))
-    n = sum(int((b["completeness"] == 0).sum()) for b in iter_rows_bounded(path, ["completeness"], batch_size=65536))
+    n = sum(int((b["completeness"] == 0).sum()) for b in iter_rows(path, ["completeness"], batch_size=65536))
     out: dict[str, np.ndarray] = {}
     strings: dict[str, list[np.ndarray]] = {}
     pos = 0
-    for rows in iter_rows_bounded(path, list(dict.fromkeys([*wanted, "completeness"])), batch_size=batch_size):
+    for rows in iter_rows(path, list(dict.fromkeys([*wanted, "completeness"])), batch_size=batch_size):
         keep = rows["completeness"] == 0
         m = int(keep.sum())
         for c in wanted:

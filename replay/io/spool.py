@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 _HEADER = struct.Struct("<HqI")
-_BUFFER = 1 << 16  # measured: 8 MB write buffers cost 6x the system time of 64 kB ones (dirty-page throttling)
+_BUFFER = 1 << 16
 
 
 class SpooledMessage(NamedTuple):
