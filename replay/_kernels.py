@@ -466,18 +466,24 @@ def _nearest_segment(x, y, ax, ay, ux, uy, length, s0, s1):  # noqa: ANN001, ANN
     bj = s0
     btc = np.nan
     for k in range(s0, s1):
-        wx = x - ax[k]
-        wy = y - ay[k]
-        t = wx * ux[k] + wy * uy[k]
-        tc = min(max(t, 0.0), length[k])
-        a = wx - tc * ux[k]
-        b = wy - tc * uy[k]
-        d2 = a * a + b * b
+        d2, tc = _clipped_dist2(x, y, k, ax, ay, ux, uy, length)
         if d2 < best:
             best = d2
             bj = k
             btc = tc
     return bj, best, btc
+
+
+@_jit_inline
+def _clipped_dist2(x, y, k, ax, ay, ux, uy, length):  # noqa: ANN001, ANN202
+    """Squared distance from (x, y) to segment k clipped at both ends, and the clipped arc position on it."""
+    wx = x - ax[k]
+    wy = y - ay[k]
+    t = wx * ux[k] + wy * uy[k]
+    tc = min(max(t, 0.0), length[k])
+    a = wx - tc * ux[k]
+    b = wy - tc * uy[k]
+    return a * a + b * b, tc
 
 
 @_jit
@@ -753,13 +759,7 @@ def _lane_candidates(
                 if dx * dx + dy * dy > reach * reach:
                     continue
                 for k in range(c, min(c + _RUN, s1)):
-                    wx = x - ax[k]
-                    wy = y - ay[k]
-                    t = wx * ux[k] + wy * uy[k]
-                    tc = min(max(t, 0.0), length[k])
-                    a = wx - tc * ux[k]
-                    b = wy - tc * uy[k]
-                    d2 = a * a + b * b
+                    d2, tc = _clipped_dist2(x, y, k, ax, ay, ux, uy, length)
                     if d2 < best or (d2 == best and k < bj):
                         best = d2
                         bj = k
