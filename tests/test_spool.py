@@ -112,6 +112,12 @@ def test_a_truncated_log_is_not_spooled_and_the_second_pass_reports_its_salvage(
     assert calls[-1] == PRED_TOPICS  # the predictions were read from the log, not from a spool
     salvage = [w for w in res.warnings if "salvaged" in w]
     assert any("of /prediction/v1, /prediction/v2 from the complete chunks" in w for w in salvage), salvage
+    # The first pass read the predictions too (to spool them), but its warning names and counts the small
+    # channels only, as a first pass without a spool does.
+    small = [w for w in salvage if "of /map, /scenario, /tracks from the complete chunks" in w]
+    assert len(small) == 1, salvage
+    monkeypatch.setattr(log_mod, "has_room", lambda *a, **k: False)
+    assert run_alignment(cut, ReadConfig(workers=1), work_dir=tmp_path / "w2").warnings == res.warnings
     assert sum(c.total("complete") for c in res.counts.values()) > 1000
     assert not (tmp_path / "w" / "spool").exists()
 

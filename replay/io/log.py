@@ -301,7 +301,10 @@ def _read_into(
     # kept is the one with the latest log time.
     aw_map_time = -1
     topics = list(small) + (sorted(spool_topics) if spool is not None else [])
-    for schema, ch, msg in iter_messages(path, topics, report, log_time_order=False, time_range=time_range):
+    # A salvage warning names and counts the small channels, as without the spool (the second pass reports the
+    # predictions it salvaged).
+    messages = iter_messages(path, topics, report, log_time_order=False, time_range=time_range, warn_topics=list(small))
+    for schema, ch, msg in messages:
         if spool is not None and ch.topic in spool_topics:
             spool.append(ch.id, msg.log_time, msg.data)
             if ch.id not in spool_channels:

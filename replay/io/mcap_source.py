@@ -98,6 +98,7 @@ def iter_messages(
     *,
     log_time_order: bool = True,
     time_range: tuple[int | None, int | None] | None = None,
+    warn_topics: Iterable[str] | None = None,
 ) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """Yield (schema, channel, message) for ``topics`` (None = all), salvaging damaged files.
 
@@ -110,9 +111,12 @@ def iter_messages(
         time_range: only messages with ``start <= log_time < end`` (None: open), read in log-time order by the
             seeking reader through the chunk index (only the chunks that meet the range are read). Needs a
             complete summary: raises ValueError without one.
+        warn_topics: the topics a salvage warning names and counts (default: ``topics``), for a reader that
+            reads more topics than it reports on.
     """
     check_mcap_file(path)
     wanted = None if topics is None else set(topics)
+    named = wanted if warn_topics is None else set(warn_topics)
     summary, reason = read_summary(path)
     if time_range is not None and summary is None:
         raise ValueError(f"{path}: a time range needs the summary's chunk index ({reason})")
@@ -136,7 +140,7 @@ def iter_messages(
             report.reader = "non-seeking"
             report.fallback_reason = reason
             it = NonSeekingReader(f, validate_crcs=True).iter_messages(topics=wanted, log_time_order=False)
-        read_here = 0
+        read_here = 0  # messages of the named topics
         while True:
             try:
                 item = next(it)
@@ -146,13 +150,14 @@ def iter_messages(
                 offset = f.tell()
                 report.truncated = True
                 report.damage = f"{type(exc).__name__}: {exc}".strip().rstrip(":")
-                which = "of every topic" if wanted is None else "of " + ", ".join(sorted(wanted))
+                which = "of every topic" if named is None else "of " + ", ".join(sorted(named))
                 report.warn(
                     f"{path}: damaged or truncated near byte {offset} ({report.damage}); salvaged "
                     f"{read_here} messages {which} from the complete chunks before it"
                 )
                 return
-            read_here += 1
+            if named is None or item[1].topic in named:
+                read_here += 1
             report.messages_read += 1
             yield item
 
