@@ -160,3 +160,26 @@ def test_a_spool_that_cannot_be_written_falls_back_to_reading_the_log(demo_log: 
     for key in a:
         _assert_same_table(a[key], b[key], key)
     assert full.counts == plain.counts and full.warnings == plain.warnings
+
+
+@pytest.mark.parametrize("summary,repeat", [(False, True), (True, False)], ids=["no-summary", "summary-without-channels"])
+def test_a_log_read_without_its_summary_is_spooled_in_file_order(tmp_path: Path, monkeypatch, summary: bool, repeat: bool) -> None:
+    """The non-seeking fallback (no summary, or one that does not repeat the channels) spools too, with the
+    room estimated from the file's size; the tables equal a pass that reads the log twice."""
+    from logs import tiny_messages
+    from test_reading import _write_custom
+
+    log = tmp_path / "x.mcap"
+    _write_custom(log, tiny_messages(), summary=summary, repeat=repeat)
+    calls = _spy_reads(monkeypatch)
+    spooled = run_alignment(log, ReadConfig(workers=2), work_dir=tmp_path / "a")
+    assert len(calls) == 1
+    monkeypatch.setattr(log_mod, "has_room", lambda *a, **k: False)
+    reread = run_alignment(log, ReadConfig(workers=2), work_dir=tmp_path / "b")
+    assert len(calls) == 3
+    a, b = _tables(spooled), _tables(reread)
+    assert sorted(a) == sorted(b) and a
+    for key in a:
+        assert a[key].num_rows > 0
+        _assert_same_table(a[key], b[key], key)
+    assert spooled.counts == reread.counts and spooled.warnings == reread.warnings
