@@ -38,7 +38,17 @@ def test_spool_round_trip_and_a_cut_file_is_an_error(tmp_path: Path) -> None:
         list(read_spool(path))
 
 
-def test_room_needs_twice_the_spool_and_a_reserve(tmp_path: Path) -> None:
+def test_room_needs_three_times_the_spool_and_a_reserve(tmp_path: Path, monkeypatch) -> None:
+    """Room for the spool and the tables beside it (3x) plus the reserve, measured on the folder's disk."""
+    from collections import namedtuple
+
+    from replay.io import spool as spool_mod
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(spool_mod.shutil, "disk_usage", lambda p: usage(0, 0, 3 * 100 + 50))
+    assert has_room(tmp_path, 100, reserve_bytes=50)
+    assert not has_room(tmp_path, 101, reserve_bytes=50)
+    monkeypatch.undo()
     assert has_room(tmp_path, 1 << 20)
     assert not has_room(tmp_path, 1 << 60)
     assert not has_room(tmp_path / "missing", 1)

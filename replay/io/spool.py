@@ -98,13 +98,14 @@ def read_spool(path: Path) -> Iterator[tuple[int, SpooledMessage]]:
 
 
 def has_room(folder: Path, expected_bytes: int, reserve_bytes: int = 1 << 30) -> bool:
-    """Whether ``folder``'s disk can take ``expected_bytes`` twice over and still keep ``reserve_bytes`` free
-    (the aligned tables are written to the same disk after the spool)."""
+    """Whether ``folder``'s disk can take a spool of ``expected_bytes`` and, beside it, the aligned tables the
+    second pass writes there (about twice the spool for the native format), and still keep ``reserve_bytes``
+    free: the spool must never be what makes the tables run out of room."""
     try:
         free = shutil.disk_usage(folder).free
     except OSError:
         return False
-    return free >= 2 * expected_bytes + reserve_bytes
+    return free >= 3 * expected_bytes + reserve_bytes
 
 
 @dataclass
