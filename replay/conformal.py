@@ -118,7 +118,13 @@ def _row_blocks(n_rows: int, per_row: int, elements: int) -> list[slice]:
 
 
 def _float_errors(err_sd_m: Any) -> np.ndarray:
-    """``err_sd_m`` as an array, float32 kept as stored (callers upcast blocks), anything else as float64."""
+    """``err_sd_m`` as an array, float32 kept as stored (callers upcast blocks), anything else as float64.
+
+    An array-like that reads rows on demand (``replay.io.aligned_store.CompleteRows``: ``shape``, ``dtype``,
+    ``ndim`` and row indexing) is passed through as it is: every use here indexes it by blocks of rows.
+    """
+    if not isinstance(err_sd_m, np.ndarray) and hasattr(err_sd_m, "shape") and hasattr(err_sd_m, "dtype"):
+        return err_sd_m
     err = np.asarray(err_sd_m)
     return err if err.dtype == np.float32 else np.asarray(err, dtype=np.float64)
 

@@ -171,24 +171,35 @@ def measure(
     rows = _rows(test, rows)
     sc = test.scenario[rows]
     size = max(1, BLOCK_ELEMENTS // max(1, _per_instance(test)))
+    ivs = {label: [calibration.interval(label, alpha) for alpha in calibration.alphas] for label in ALL_LABELS}
+    # Per held-out instance, under the pooled intervals and under its own scenario's: one pass over the rows
+    # (each instance's values do not depend on the block it is computed in).
+    n_a = len(calibration.alphas)
+    covered = {which: np.zeros((n_a, rows.size), dtype=bool) for which in ("all", "own")}
+    union = {which: np.full((n_a, rows.size), np.inf) for which in ("all", "own")}
+    for sl, block in _blocks(rows, size):
+        err, mask, pred = test.err_sd_m[block], test.mode_mask[block], test.pred_sd_m[block]
+        pos = np.arange(sl.start, sl.stop)
+        groups = [("all", POOLED_LABEL, np.ones(pos.size, dtype=bool))]
+        groups += [("own", label, sc[sl] == code) for code, label in enumerate(SCENARIO_LABELS)]
+        for which, label, sel in groups:
+            if not sel.any():
+                continue
+            e, m, p, at = (err, mask, pred, pos) if sel.all() else (err[sel], mask[sel], pred[sel], pos[sel])
+            for j, iv in enumerate(ivs[label]):
+                covered[which][j, at] = metrics.joint_covered(e, m, iv.q_s_m, iv.q_d_m)
+                if iv.is_finite:
+                    union[which][j, at] = metrics.union_area_m2(p, m, iv.q_s_m, iv.q_d_m)
     out = {}
     for label in ALL_LABELS:
-        idx = rows[_select(sc, label)]
-        ivs = [calibration.interval(label, alpha) for alpha in calibration.alphas]
-        covered = np.zeros((len(ivs), idx.size), dtype=bool)
-        union = np.full((len(ivs), idx.size), np.inf)
-        for sl, block in _blocks(idx, size):
-            err, mask, pred = test.err_sd_m[block], test.mode_mask[block], test.pred_sd_m[block]
-            for j, iv in enumerate(ivs):
-                covered[j, sl] = metrics.joint_covered(err, mask, iv.q_s_m, iv.q_d_m)
-                if iv.is_finite:
-                    union[j, sl] = metrics.union_area_m2(pred, mask, iv.q_s_m, iv.q_d_m)
-        for j, (alpha, iv) in enumerate(zip(calibration.alphas, ivs)):
+        sel = _select(sc, label)
+        which = "all" if label == POOLED_LABEL else "own"
+        for j, (alpha, iv) in enumerate(zip(calibration.alphas, ivs[label])):
             out[(label, alpha)] = IntervalMetrics(
-                n_test=int(idx.size),
-                joint_coverage=_mean(covered[j].astype(float)),
+                n_test=int(sel.sum()),
+                joint_coverage=_mean(covered[which][j, sel].astype(float)),
                 mean_box_area_m2=metrics.mean_box_area_m2(iv.q_s_m, iv.q_d_m),
-                union_area_m2=_mean(union[j]) if iv.is_finite else float("inf"),
+                union_area_m2=_mean(union[which][j, sel]) if iv.is_finite else float("inf"),
                 status=iv.status.value,
                 fallback=iv.fallback,
             )

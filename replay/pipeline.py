@@ -375,9 +375,10 @@ class _PredictorStore:
 
 
 INSTANCE_COLUMNS = ("err_sd_m", "pred_sd_m", "mode_mask", "mode_prob", "pred_xy_m", "gt_xy_m", "scenario", "agent_id", "t0_ns")
+_LAZY_COLUMNS = ("err_sd_m", "pred_sd_m", "pred_xy_m", "gt_xy_m")  # the (K, T, 2) and (T, 2) arrays
 
 
-def load_instances(store: Path, group_prefix: str | None = None) -> Instances:
+def load_instances(store: Path, group_prefix: str | None = None, lazy: bool = False) -> Instances:
     """The complete instances of one stored table, in the stored float32 (coordinates, errors, probabilities).
 
     The stored values are float32, so float64 copies would hold the same numbers at twice the memory: the
@@ -389,14 +390,34 @@ def load_instances(store: Path, group_prefix: str | None = None) -> Instances:
         store: an aligned table written by :func:`run_alignment`.
         group_prefix: if given, every instance's split group is this string (a log id: split by log);
             otherwise the group is the agent id (split by agent within the log).
+        lazy: keep only the small columns in memory; ``err_sd_m``, ``pred_sd_m``, ``pred_xy_m`` and
+            ``gt_xy_m`` are then array-likes that read the rows they are indexed with from the table
+            (:class:`replay.io.aligned_store.CompleteRows`), with the same values. The evaluation indexes
+            them block by block, so its memory no longer holds those arrays (about 11 kB per instance).
 
     Returns:
         The instances: float32 ``err_sd_m``, ``pred_sd_m``, ``mode_prob``, ``pred_xy_m``, ``gt_xy_m``; bool
         ``mode_mask``; int64 ``scenario`` and ``t0_ns``; str ``group``.
     """
     from replay.evaluation import Instances
-    from replay.io.aligned_store import read_complete
+    from replay.io.aligned_store import CompleteRows, read_complete
 
+    if lazy:
+        small = read_complete(store, [c for c in INSTANCE_COLUMNS if c not in _LAZY_COLUMNS])
+        rows = CompleteRows(store)
+        cols = {**small, **{c: rows.column(c) for c in _LAZY_COLUMNS}}
+        group = cols["agent_id"] if group_prefix is None else np.full(cols["agent_id"].shape, group_prefix)
+        return Instances(
+            err_sd_m=cols["err_sd_m"],
+            pred_sd_m=cols["pred_sd_m"],
+            mode_mask=cols["mode_mask"].astype(bool, copy=False),
+            mode_prob=cols["mode_prob"].astype(np.float32, copy=False),
+            pred_xy_m=cols["pred_xy_m"],
+            gt_xy_m=cols["gt_xy_m"],
+            scenario=cols["scenario"].astype(np.int64),
+            group=group.astype(str),
+            t0_ns=cols["t0_ns"].astype(np.int64),
+        )
     cols = read_complete(store, INSTANCE_COLUMNS)
     group = cols["agent_id"] if group_prefix is None else np.full(cols["agent_id"].shape, group_prefix)
     f32 = lambda name: cols[name].astype(np.float32, copy=False)  # noqa: E731
@@ -460,7 +481,7 @@ def run(
     evaluations = {}
     for key, store in alignment.stores.items():
         meta = alignment.metas[key]
-        inst = load_instances(store)
+        inst = load_instances(store, lazy=True)  # the big arrays are read block by block, from the table
         evaluations[key] = evaluate(
             key, meta.step_s, inst, cal_cfg, risk_cfg, families,
             saved=saved.get(key) if saved is not None else None,

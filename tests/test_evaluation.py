@@ -240,3 +240,51 @@ def test_concat_instances_keeps_dtypes_and_order(inst: Instances) -> None:
     assert both.n == 25 and both.err_sd_m.dtype == np.float32
     assert_same(both, inst.take(np.arange(25)))
     assert concat_instances([a]) is a  # one part: no copy
+
+
+@pytest.fixture(scope="module")
+def demo_store(demo_log, tmp_path_factory: pytest.TempPathFactory):
+    """One predictor's table of the demo log, written in small record batches (many per file)."""
+    d = tmp_path_factory.mktemp("demo_store")
+    al = run_alignment(demo_log, ReadConfig(workers=1, batch_messages=16), work_dir=d)
+    return al.stores["simnet@v1"]
+
+
+def test_lazy_columns_read_the_rows_they_are_indexed_with(demo_store) -> None:
+    """CompleteRows gives, for any rows in any order (integer arrays, boolean masks, slices), the values of
+    read_complete: the same dtype and bits, err_sd_m derived the same way; bad keys name the column."""
+    from replay.io.aligned_store import CompleteRows
+
+    ref = read_complete(demo_store, ["err_sd_m", "pred_sd_m", "pred_xy_m", "gt_xy_m"])
+    rows = CompleteRows(demo_store)
+    n = rows.n
+    assert n == ref["err_sd_m"].shape[0] > 2000
+    rng = np.random.default_rng(0)
+    keys = [rng.permutation(n)[:700], np.sort(rng.choice(n, 900, replace=False)), np.arange(n) % 3 == 0, slice(5, n, 7),
+            np.array([n - 1, 0, n - 1])]
+    for name, want in ref.items():
+        col = rows.column(name)
+        assert col.shape == want.shape and col.dtype == want.dtype == np.float32 and col.ndim == want.ndim
+        for key in keys:
+            got = col[key]
+            assert got.dtype == np.float32
+            np.testing.assert_array_equal(got.view(np.uint32), want[key].view(np.uint32), err_msg=name)
+    with pytest.raises(TypeError, match="err_sd_m: rows are read by"):
+        rows.column("err_sd_m")[np.zeros((2, 2), np.int64)]
+    with pytest.raises(KeyError, match="scenario"):
+        rows.column("scenario")
+
+
+def test_lazy_instances_evaluate_as_the_loaded_ones(demo_store) -> None:
+    """The main job's lazy instances (the big arrays read block by block) give the evaluation of the arrays
+    in memory, bit for bit: radii, held-out metrics, point metrics, MAE and the reliability fits."""
+    eager = load_instances(demo_store)
+    lazy = load_instances(demo_store, lazy=True)
+    assert not isinstance(lazy.err_sd_m, np.ndarray) and isinstance(eager.err_sd_m, np.ndarray)
+    for name in ("mode_mask", "mode_prob", "scenario", "group", "t0_ns"):
+        np.testing.assert_array_equal(getattr(lazy, name), getattr(eager, name), err_msg=name)
+    cfg = CalibrationConfig(alphas=(0.2, 0.1))
+    a = evaluate("simnet@v1", 0.1, eager, cfg, RiskConfig())
+    b = evaluate("simnet@v1", 0.1, lazy, cfg, RiskConfig())
+    assert a.intervals and a.points
+    assert_same(a, b)

@@ -159,6 +159,14 @@ def test_a_directory_of_parts_with_different_k_reads_as_one_table_padded(tmp_pat
     assert second["mode_mask"].tolist() == [[True, True, False]] * 2
     assert second["mode_prob"][:, 2].tolist() == [0.0, 0.0]
     np.testing.assert_array_equal(second["t0_ns"], [100, 100])
+    # Read on demand, row by row, the parts are padded the same way.
+    from replay.io.aligned_store import CompleteRows
+
+    lazy = CompleteRows(store)
+    for name in ("pred_sd_m", "err_sd_m", "pred_xy_m"):
+        whole = np.concatenate([r[name] for r in rows])
+        got = lazy.column(name)[np.array([3, 0, 2, 1])]
+        np.testing.assert_array_equal(got, whole[[3, 0, 2, 1]], err_msg=name)
 
 
 @needs_fork

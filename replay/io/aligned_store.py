@@ -382,3 +382,111 @@ def read_complete(path: Path, columns: Sequence[str], batch_size: int = 1024) ->
             shape, dtype = shapes.get(c, (lambda k, t: (), np.int64))
             out[c] = np.zeros((0, *shape(meta.num_modes, meta.num_steps)), dtype=str if c == "agent_id" else dtype)
     return {c: out[c] for c in wanted}
+
+
+class CompleteRows:
+    """The complete instances of a stored table, whose array columns are read from the files on demand.
+
+    :meth:`column` gives an array-like of one column over the complete rows: ``shape``, ``dtype``, ``ndim``,
+    and indexing by an integer array or a slice, which reads just the record batches holding those rows
+    (the selected columns only) and returns a numpy array with the values :func:`read_complete` gives
+    (``err_sd_m`` derived as ``pred_sd_m - gt_sd_m`` in float32, K padded across parts). So the stages after
+    the pass can hold the small columns in memory and gather the (K, T, 2) arrays block by block.
+    """
+
+    _CACHE = 6  # decoded record batches kept, per column: the blocks of a pass over rows in order reuse them
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.meta = read_meta(path)
+        self._parts = store_parts(path)
+        self._part_meta = [_read_part_meta(p) for p in self._parts]
+        starts: list[int] = []  # global table row of each record batch's first row, over every part in order
+        where: list[tuple[int, int]] = []  # (part, batch) of each record batch
+        complete: list[np.ndarray] = []
+        row = 0
+        for pi, part in enumerate(self._parts):
+            with pa.OSFile(str(part)) as f:
+                reader = ipc.open_file(f, options=ipc.IpcReadOptions(included_fields=[ipc.open_file(f).schema.names.index("completeness")]))
+                for bi in range(reader.num_record_batches):
+                    b = reader.get_batch(bi)
+                    starts.append(row)
+                    where.append((pi, bi))
+                    complete.append(row + np.flatnonzero(b.column("completeness").to_numpy(zero_copy_only=False) == 0))
+                    row += b.num_rows
+        self._starts = np.asarray(starts, dtype=np.int64)
+        self._where = where
+        self.rows = np.concatenate(complete) if complete else np.zeros(0, np.int64)  # table row of each instance
+        self._cache: dict[tuple[str, int], np.ndarray] = {}
+
+    @property
+    def n(self) -> int:
+        """Number of complete instances."""
+        return int(self.rows.size)
+
+    def column(self, name: str) -> _LazyColumn:
+        """One array column (``err_sd_m`` included) of the complete rows, read on demand."""
+        shapes = {**_ARRAY_COLUMNS, "err_sd_m": _ARRAY_COLUMNS["pred_sd_m"]}
+        if name not in shapes:
+            raise KeyError(f"{name}: not an array column of an aligned table")
+        shape, dtype = shapes[name]
+        return _LazyColumn(self, name, (self.n, *shape(self.meta.num_modes, self.meta.num_steps)), np.dtype(dtype))
+
+    def _batch(self, name: str, g: int) -> np.ndarray:
+        """Column ``name`` (stored, not derived) of record batch ``g``, as numpy, K padded."""
+        hit = self._cache.pop((name, g), None)
+        if hit is None:
+            pi, bi = self._where[g]
+            part, meta = self._parts[pi], self._part_meta[pi]
+            with pa.OSFile(str(part)) as f:
+                fields = [ipc.open_file(f).schema.names.index(name)]
+                batch = ipc.open_file(f, options=ipc.IpcReadOptions(included_fields=fields)).get_batch(bi)
+            out = _to_numpy(batch, meta)
+            if meta.num_modes < self.meta.num_modes:
+                out = _pad_modes(out, self.meta.num_modes)
+            hit = out[name]
+            if len(self._cache) >= self._CACHE * 3:
+                self._cache.pop(next(iter(self._cache)))
+        self._cache[(name, g)] = hit  # most recent last
+        return hit
+
+    def gather(self, name: str, idx: np.ndarray) -> np.ndarray:
+        """Column ``name`` at the complete instances ``idx`` (in that order)."""
+        rows = self.rows[idx]
+        g = np.searchsorted(self._starts, rows, side="right") - 1
+        stored = _DERIVED.get(name, (name,))
+        pieces = {s: None for s in stored}
+        shape = self.column(name).shape[1:]
+        out = np.empty((rows.size, *shape), dtype=np.float32 if name in _DERIVED else _ARRAY_COLUMNS[name][1])
+        for gb in np.unique(g):
+            sel = np.flatnonzero(g == gb)
+            local = rows[sel] - self._starts[gb]
+            for s in stored:
+                pieces[s] = self._batch(s, int(gb))[local]
+            out[sel] = pieces["pred_sd_m"] - pieces["gt_sd_m"][:, None] if name in _DERIVED else pieces[name]
+        return out
+
+
+class _LazyColumn:
+    """An array column of :class:`CompleteRows`, indexable like a numpy array by rows (see there)."""
+
+    def __init__(self, rows: CompleteRows, name: str, shape: tuple[int, ...], dtype: np.dtype) -> None:
+        self._rows, self.name, self.shape, self.dtype = rows, name, shape, dtype
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key: object) -> np.ndarray:
+        if isinstance(key, slice):
+            idx = np.arange(self.shape[0])[key]
+        else:
+            idx = np.asarray(key)
+            if idx.dtype == bool:
+                idx = np.flatnonzero(idx)
+            elif idx.ndim != 1 or idx.dtype.kind not in "iu":
+                raise TypeError(f"{self.name}: rows are read by a 1-D integer or boolean array, or a slice")
+        return self._rows.gather(self.name, idx.astype(np.int64, copy=False))
