@@ -344,7 +344,7 @@ def read_complete(path: Path, columns: Sequence[str], batch_size: int = 1024) ->
 
     Same values as ``read_columns(path, columns)``, but each column is filled batch by batch into one array
     allocated up front (the complete rows are counted first, from the small ``completeness`` column): no
-    list of batches, no concatenation and no filtered copy, and no read-ahead (:func:`iter_rows_bounded`),
+    list of batches, no concatenation and no filtered copy, and a record batch at a time (:func:`iter_rows`),
     so the peak is the result plus one batch.
     String columns (``agent_id``, whose width varies per batch) are joined at the end.
 
