@@ -68,6 +68,8 @@ elif mode == "warm":
         K.path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros(1), 1.0, 1.0)
         K.lane_candidates(np.zeros((1, 4)), np.array([0, 1]), np.zeros((1, 2)), np.ones((1, 2)), np.ones(1),
                           np.zeros(1), np.zeros(1, np.int64), np.zeros((1, 2)), 1.0)
+    if hasattr(K, "interpolate_tracks"):  # the alignment kernel (absent in older trees)
+        K.interpolate_tracks(np.zeros(1, np.int64), np.array([0, 1]), np.zeros((1, 2)), np.zeros(1, np.int64), np.zeros(1, np.int64), 1)
     extra = {}
 elif mode == "pipeline":
     import tempfile

@@ -12,6 +12,8 @@ Pure functions: the pipeline loads the arrays (from the aligned tables) and pass
 Memory: the instance arrays stay float32, as stored, and are never copied whole. The held-out and
 calibration sides are row indices into them; each stage gathers blocks of rows (a few thousand instances)
 and upcasts only those to float64 where it computes, so every number is the one of the float64 arrays.
+The (K, T, 2) arrays may also be array-likes that read those rows from the aligned table when indexed
+(``load_instances(..., lazy=True)``, which the main job uses): only the small columns are then in memory.
 """
 
 from __future__ import annotations

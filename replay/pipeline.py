@@ -403,24 +403,19 @@ def load_instances(store: Path, group_prefix: str | None = None, lazy: bool = Fa
     from replay.io.aligned_store import CompleteRows, read_complete
 
     if lazy:
-        small = read_complete(store, [c for c in INSTANCE_COLUMNS if c not in _LAZY_COLUMNS])
         rows = CompleteRows(store)
-        cols = {**small, **{c: rows.column(c) for c in _LAZY_COLUMNS}}
-        group = cols["agent_id"] if group_prefix is None else np.full(cols["agent_id"].shape, group_prefix)
-        return Instances(
-            err_sd_m=cols["err_sd_m"],
-            pred_sd_m=cols["pred_sd_m"],
-            mode_mask=cols["mode_mask"].astype(bool, copy=False),
-            mode_prob=cols["mode_prob"].astype(np.float32, copy=False),
-            pred_xy_m=cols["pred_xy_m"],
-            gt_xy_m=cols["gt_xy_m"],
-            scenario=cols["scenario"].astype(np.int64),
-            group=group.astype(str),
-            t0_ns=cols["t0_ns"].astype(np.int64),
-        )
-    cols = read_complete(store, INSTANCE_COLUMNS)
+        cols = {
+            **read_complete(store, [c for c in INSTANCE_COLUMNS if c not in _LAZY_COLUMNS]),
+            **{c: rows.column(c) for c in _LAZY_COLUMNS},  # float32 already, read on demand
+        }
+    else:
+        cols = read_complete(store, INSTANCE_COLUMNS)
     group = cols["agent_id"] if group_prefix is None else np.full(cols["agent_id"].shape, group_prefix)
-    f32 = lambda name: cols[name].astype(np.float32, copy=False)  # noqa: E731
+
+    def f32(name: str) -> np.ndarray:
+        a = cols[name]
+        return a.astype(np.float32, copy=False) if isinstance(a, np.ndarray) else a
+
     return Instances(
         err_sd_m=f32("err_sd_m"),
         pred_sd_m=f32("pred_sd_m"),

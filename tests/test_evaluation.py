@@ -222,7 +222,7 @@ def test_rows_come_in_batches_of_the_asked_size_across_the_files_record_batches(
     store = next(iter(run_alignment(log, ReadConfig(workers=1, batch_messages=2), work_dir=tmp_path).stores.values()))
     with pa.OSFile(str(store)) as f:
         sizes = [ipc.open_file(f).get_batch(i).num_rows for i in range(ipc.open_file(f).num_record_batches)]
-    assert len(sizes) > 3 and len(set(sizes)) >= 1
+    assert len(sizes) > 3  # several record batches per file, to be cut and joined
     cols = ["t0_ns", "agent_id", "err_sd_m", "pred_xy_m", "completeness"]
     whole = read_columns(store, cols, filter_complete=False)
     n = whole["t0_ns"].size

@@ -200,10 +200,10 @@ def test_input_is_never_modified(tiny_log, tmp_path):
     assert copy.read_bytes() == before
 
 
-def test_stacking_pads_k_with_nan_and_a_false_mask_and_constant_k_is_the_same_grid() -> None:
+def test_stacking_pads_k_with_nan_and_a_false_mask() -> None:
     """Stacked messages: instance i's mode m is flat row (sum of earlier K) + m, widened to float64; missing
-    modes are NaN with probability 0 and a False mask. A batch where every K is equal takes the direct path,
-    which must give the same arrays as the padded path for the same rows."""
+    modes are NaN with probability 0 and a False mask; a batch with a constant K and one with a smaller K
+    later give the same arrays for the same rows."""
     from replay.io import native
     from replay.model import PredictorId
 

@@ -394,20 +394,23 @@ class CompleteRows:
     the pass can hold the small columns in memory and gather the (K, T, 2) arrays block by block.
     """
 
-    _CACHE = 6  # decoded record batches kept, per column: the blocks of a pass over rows in order reuse them
+    _CACHE = 16  # decoded (column, record batch) pairs kept: the blocks of a pass over rows in order reuse them
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.meta = read_meta(path)
         self._parts = store_parts(path)
         self._part_meta = [_read_part_meta(p) for p in self._parts]
+        self._names: list[list[str]] = []  # each part's column names (the field indices to read)
         starts: list[int] = []  # global table row of each record batch's first row, over every part in order
         where: list[tuple[int, int]] = []  # (part, batch) of each record batch
         complete: list[np.ndarray] = []
         row = 0
         for pi, part in enumerate(self._parts):
             with pa.OSFile(str(part)) as f:
-                reader = ipc.open_file(f, options=ipc.IpcReadOptions(included_fields=[ipc.open_file(f).schema.names.index("completeness")]))
+                self._names.append(ipc.open_file(f).schema.names)
+                fields = [self._names[pi].index("completeness")]
+                reader = ipc.open_file(f, options=ipc.IpcReadOptions(included_fields=fields))
                 for bi in range(reader.num_record_batches):
                     b = reader.get_batch(bi)
                     starts.append(row)
@@ -426,11 +429,16 @@ class CompleteRows:
 
     def column(self, name: str) -> _LazyColumn:
         """One array column (``err_sd_m`` included) of the complete rows, read on demand."""
-        shapes = {**_ARRAY_COLUMNS, "err_sd_m": _ARRAY_COLUMNS["pred_sd_m"]}
-        if name not in shapes:
+        shape, dtype = self._layout(name)
+        return _LazyColumn(self, name, (self.n, *shape), dtype)
+
+    def _layout(self, name: str) -> tuple[tuple[int, ...], np.dtype]:
+        """Per-instance shape and dtype of an array column (``err_sd_m``: ``pred_sd_m``'s)."""
+        stored = _DERIVED.get(name, (name,))[0]
+        if stored not in _ARRAY_COLUMNS:
             raise KeyError(f"{name}: not an array column of an aligned table")
-        shape, dtype = shapes[name]
-        return _LazyColumn(self, name, (self.n, *shape(self.meta.num_modes, self.meta.num_steps)), np.dtype(dtype))
+        shape, dtype = _ARRAY_COLUMNS[stored]
+        return shape(self.meta.num_modes, self.meta.num_steps), np.dtype(dtype)
 
     def _batch(self, name: str, g: int) -> np.ndarray:
         """Column ``name`` (stored, not derived) of record batch ``g``, as numpy, K padded."""
@@ -439,13 +447,13 @@ class CompleteRows:
             pi, bi = self._where[g]
             part, meta = self._parts[pi], self._part_meta[pi]
             with pa.OSFile(str(part)) as f:
-                fields = [ipc.open_file(f).schema.names.index(name)]
+                fields = [self._names[pi].index(name)]
                 batch = ipc.open_file(f, options=ipc.IpcReadOptions(included_fields=fields)).get_batch(bi)
             out = _to_numpy(batch, meta)
             if meta.num_modes < self.meta.num_modes:
                 out = _pad_modes(out, self.meta.num_modes)
             hit = out[name]
-            if len(self._cache) >= self._CACHE * 3:
+            if len(self._cache) >= self._CACHE:
                 self._cache.pop(next(iter(self._cache)))
         self._cache[(name, g)] = hit  # most recent last
         return hit
@@ -456,8 +464,8 @@ class CompleteRows:
         g = np.searchsorted(self._starts, rows, side="right") - 1
         stored = _DERIVED.get(name, (name,))
         pieces = {s: None for s in stored}
-        shape = self.column(name).shape[1:]
-        out = np.empty((rows.size, *shape), dtype=np.float32 if name in _DERIVED else _ARRAY_COLUMNS[name][1])
+        shape, dtype = self._layout(name)
+        out = np.empty((rows.size, *shape), dtype=dtype)
         for gb in np.unique(g):
             sel = np.flatnonzero(g == gb)
             local = rows[sel] - self._starts[gb]

@@ -1,14 +1,14 @@
 """The prediction messages met by the first pass, kept on disk for the second (so every chunk is read once).
 
 The small channels are read in a first pass over the log, and the predictions in a second (see
-``docs/performance.md``, "Why the log is read twice"). Both passes would decompress every chunk, since a
+``docs/performance.md``, "Every chunk is decompressed once"). Both passes would decompress every chunk, since a
 chunk holds messages of every channel. Instead, the first pass writes each prediction message it meets, as it
 is, to a spool file: one per log-time range, in the order the second pass would read them. The second pass
 reads the spool, which costs a copy instead of a decompression, a CRC and the record parsing.
 
 A record is ``<channel id: u16> <log time: i64> <length: u32> <data>``, little-endian. The spool holds the
 messages' bytes uncompressed, about twice the log's size for the native format, so it is written only where
-the disk has room for it (:func:`has_room`), and it is deleted with the pass's work folder.
+the disk has room for it (:func:`has_room`), and it is deleted when the pass returns.
 """
 
 from __future__ import annotations
