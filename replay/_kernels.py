@@ -1013,3 +1013,37 @@ def union_area(pred: NDArrayFloat, mask: np.ndarray, qs: NDArrayFloat, qd: NDArr
         np.ascontiguousarray(qd, np.float64), out,
     )
     return out
+
+
+def warm() -> list[str]:
+    """Load the kernels of the streaming pass now: numba's start-up (~0.8 s) and its cached code, once.
+
+    Processes forked afterwards inherit them, so a pass on several processes pays the start-up once instead of
+    once per process. Each kernel is called on a tiny input with the types the pass gives it (the wrappers fix
+    dtypes and layout), which loads the compiled code from numba's cache (or compiles it on a first run).
+    A no-op on the numpy path.
+
+    Returns:
+        The names of the kernels loaded (empty on the numpy path).
+    """
+    if not enabled():
+        return []
+    z, i, one = np.zeros(2), np.zeros(1, np.int64), np.ones(1, np.int64)
+
+    def ro(a: np.ndarray) -> np.ndarray:  # read-only arrays are another signature (the pass passes some)
+        v = a.view()
+        v.flags.writeable = False
+        return v
+
+    interpolate_tracks(i, np.array([0, 1]), np.zeros((1, 2)), i, i, 1)
+    interpolate_tracks(ro(i), ro(np.array([0, 1])), np.zeros((1, 2)), i, i, 1)  # tracks from the spilled rows
+    segment_runs(z, z, z + 1, z, z + 1, z, z)
+    for hint in (z[:1], ro(z[:1])):  # the paths' hints come read-only (broadcast), the start points' not
+        project_in_window(*[z] * 12, i, one, z[:1], 8.0, i, z[:1], z[:1], z[:1], z[:1], hint)
+    nearest_on_polyline(z, z, z + 1, z, z + 1, z, z)
+    path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros(1), 1.0, 1.0)
+    path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)))
+    lane_candidates(np.zeros((1, 4)), np.array([0, 1]), np.zeros((1, 2)), np.ones((1, 2)), np.ones(1),
+                    np.zeros(1), i, np.zeros((1, 2)), 1.0)
+    distance_to_lanes(np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.array([0, 1]), i, np.zeros((1, 2)), True)
+    return [name for name, obj in globals().items() if isinstance(obj, _Lazy) and obj._compiled is not None]

@@ -50,6 +50,7 @@ def run_jobs(
     job: Callable[[int, Callable[[int], None]], R],
     n: int,
     progress: Callable[[int], None] | None = None,
+    meanwhile: Callable[[], object] | None = None,
 ) -> list[R]:
     """``[job(0, report), ..., job(n - 1, report)]``, jobs 1.. on forked workers and job 0 here.
 
@@ -57,19 +58,25 @@ def run_jobs(
         job: called as ``job(i, report)``; ``report(k)`` adds ``k`` to the progress (from any process).
         n: number of jobs.
         progress: called in this process with each progress increment.
+        meanwhile: work for this process while the workers run: then every job runs on a worker (n of them),
+            and ``meanwhile()`` here (say, loading what later forks should inherit). Where nothing is forked
+            (one job, or no fork), it runs first, here, before the jobs.
     """
     if n <= 1 or not can_fork():
+        if meanwhile is not None:
+            meanwhile()
         return [job(i, progress or (lambda k: None)) for i in range(n)]
     ctx = mp.get_context("fork")
     q = ctx.SimpleQueue()
     _JOB[:] = [job]
     _PROGRESS[:] = [q]
-    pool = ctx.Pool(processes=n - 1, initializer=_init_worker)
+    here_first = meanwhile is None  # job 0 runs here, unless this process has other work
+    pool = ctx.Pool(processes=n - 1 if here_first else n, initializer=_init_worker)
     _JOB.clear()
     _PROGRESS.clear()
     ok = False
     try:
-        pending = [pool.apply_async(_run_job, (i,)) for i in range(1, n)]
+        pending = [pool.apply_async(_run_job, (i,)) for i in range(1 if here_first else 0, n)]
         pool.close()
 
         def drain() -> None:
@@ -83,8 +90,11 @@ def run_jobs(
                 progress(k)
             drain()
 
-        first = job(0, here)
-        results: list[R] = [first]
+        results: list[R] = []
+        if here_first:
+            results.append(job(0, here))
+        else:
+            meanwhile()
         for p in pending:
             while True:
                 try:

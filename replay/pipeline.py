@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from replay import frenet
+from replay import _kernels, frenet
 from replay.align import align
 from replay.config import ReadConfig
 from replay.io.aligned_store import AlignedWriter, StoreMeta, assemble_parts, store_parts
@@ -258,7 +258,9 @@ def _run_alignment(
 ) -> AlignmentResult:
     # The first pass spools the prediction messages it meets (replay.io.spool); the second pass then runs on
     # the same log-time ranges, whose spools it reads instead of the log.
-    contents = read_log(path, cfg, spool_dir=spool_dir)
+    # While worker processes read the log, this one loads the compiled kernels, which the second pass's workers
+    # then inherit: numba's start-up is paid once instead of once per process.
+    contents = read_log(path, cfg, spool_dir=spool_dir, meanwhile=_kernels.warm)
     scenario_map = ScenarioMap.load(cfg.scenario_map) if cfg.scenario_map else ScenarioMap()
     workers = cfg.workers or default_workers()
     topics = [c.topic for c in contents.prediction_channels]

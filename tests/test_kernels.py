@@ -355,3 +355,34 @@ def test_interpolation_compiled_equals_numpy_bitwise(shuffle: bool) -> None:
         assert r.dtype == g.dtype and r.shape == g.shape, name
         np.testing.assert_array_equal(r.view(np.uint8), g.view(np.uint8), err_msg=name)
     assert ref[1].sum() > 50 and (~ref[1]).sum() > 50 and (ref[2] == -1).sum() > 10  # every branch is hit
+
+
+_WARM_CHECK = """
+import sys, tempfile
+from pathlib import Path
+from replay import _kernels as K
+warmed = K.warm()
+def sigs():
+    return {n: set(o._compiled.signatures) for n, o in vars(K).items() if isinstance(o, K._Lazy) and o._compiled is not None}
+before = sigs()
+from replay.config import ReadConfig
+from replay.pipeline import run_alignment
+with tempfile.TemporaryDirectory() as d:
+    run_alignment(Path(sys.argv[1]), ReadConfig(workers=1), work_dir=Path(d))
+after = sigs()
+print(sorted(warmed))
+print(sorted(n for n in after if after[n] - before.get(n, set())))
+"""
+
+
+@needs_numba
+def test_warm_loads_every_kernel_of_the_pass_with_its_signatures(demo_log: Path) -> None:
+    """In a fresh interpreter: after :func:`_kernels.warm`, a pass on the demo log loads no kernel and no
+    signature that warm did not (so processes forked after warm compile nothing)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _WARM_CHECK, str(demo_log)], capture_output=True, text=True, check=True)
+    warmed, new = out.stdout.splitlines()[-2:]
+    assert "_project_in_window" in warmed and "_interpolate_tracks" in warmed and "_lane_candidates" in warmed
+    assert new == "[]", f"kernels or signatures the pass used that warm did not load: {new}"

@@ -41,6 +41,20 @@ def test_jobs_run_in_order_on_other_processes_and_report_progress() -> None:
 
 
 @needs_fork
+def test_with_work_meanwhile_every_job_runs_on_a_worker_while_this_process_does_it() -> None:
+    seen, done = [], []
+    out = run_jobs(_pid_with_progress, 2, seen.append, meanwhile=lambda: done.append(os.getpid()))
+    assert [i for i, _ in out] == [0, 1]
+    assert all(pid != os.getpid() for _, pid in out) and out[0][1] != out[1][1]
+    assert done == [os.getpid()] and sorted(seen) == [1, 2]
+    assert mp.active_children() == []
+    # One job: nothing is forked, and the work runs here first.
+    order = []
+    assert run_jobs(lambda i, _: order.append("job") or i, 1, meanwhile=lambda: order.append("meanwhile")) == [0]
+    assert order == ["meanwhile", "job"]
+
+
+@needs_fork
 def test_a_jobs_error_is_raised_here_with_its_message_and_no_worker_is_left() -> None:
     with pytest.raises(LogFormatError, match=r"topic /p at log time 2: field 'xy_m' is malformed"):
         run_jobs(_fails_in_job_2, 4)

@@ -72,13 +72,37 @@ def _assert_same_table(a: pa.Table, b: pa.Table, key: str) -> None:
             assert x.equals(y), f"{key}: {name}"
 
 
-def _spy_reads(monkeypatch: pytest.MonkeyPatch) -> list[set[str]]:
-    """Record the topic set of every read of the log."""
-    calls: list[set[str]] = []
+class _Reads:
+    """The topic sets of the reads of the log, in every process (forked workers append to one file)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        path.write_text("")
+
+    def add(self, topics: set[str]) -> None:
+        with self.path.open("a") as f:  # one short write per line: lines of several processes do not mix
+            f.write(",".join(sorted(topics)) + "\n")
+
+    def _all(self) -> list[set[str]]:
+        return [set(line.split(",")) for line in self.path.read_text().splitlines()]
+
+    def __len__(self) -> int:
+        return len(self._all())
+
+    def __getitem__(self, i: int) -> set[str]:
+        return self._all()[i]
+
+    def clear(self) -> None:
+        self.path.write_text("")
+
+
+def _spy_reads(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> _Reads:
+    """Record the topic set of every read of the log, in this process and in the forked workers."""
+    calls = _Reads(tmp_path / "reads.txt")
     real = log_mod.iter_messages
 
     def spy(path, topics, *a, **k):  # noqa: ANN001, ANN202
-        calls.append(set(topics))
+        calls.add(set(topics))
         return real(path, topics, *a, **k)
 
     monkeypatch.setattr(log_mod, "iter_messages", spy)
@@ -95,9 +119,10 @@ def test_a_pass_on_the_spool_equals_a_pass_on_the_log(demo_log: Path, tmp_path: 
     warnings are those of the pass that reads the predictions from the log; the log is read once, and the
     spool is gone afterwards."""
     monkeypatch.setattr(log_mod, "SHARD_MIN_BYTES", 1 << 20)
-    calls = _spy_reads(monkeypatch)
+    calls = _spy_reads(monkeypatch, tmp_path)
     spooled = run_alignment(demo_log, ReadConfig(workers=workers), work_dir=tmp_path / "a")
-    assert len(calls) == 1 and PRED_TOPICS < calls[0]  # one read (per range), of the small channels and the predictions
+    # One read per range (on as many workers), each of the small channels and the predictions.
+    assert len(calls) == workers and all(PRED_TOPICS < c for c in calls._all()), calls._all()
     assert not (tmp_path / "a" / "spool").exists()
     assert mp.active_children() == []
     calls.clear()
@@ -117,7 +142,7 @@ def test_a_truncated_log_is_not_spooled_and_the_second_pass_reports_its_salvage(
     cut = tmp_path / "cut.mcap"
     data = demo_log.read_bytes()
     cut.write_bytes(data[: len(data) * 2 // 3])
-    calls = _spy_reads(monkeypatch)
+    calls = _spy_reads(monkeypatch, tmp_path)
     res = run_alignment(cut, ReadConfig(workers=1), work_dir=tmp_path / "w")
     assert calls[-1] == PRED_TOPICS  # the predictions were read from the log, not from a spool
     salvage = [w for w in res.warnings if "salvaged" in w]
@@ -159,7 +184,7 @@ def test_a_spool_that_cannot_be_written_falls_back_to_reading_the_log(demo_log: 
         written.append(self)
 
     monkeypatch.setattr(spool_mod.SpoolWriter, "__init__", init)
-    calls = _spy_reads(monkeypatch)
+    calls = _spy_reads(monkeypatch, tmp_path)
     full = run_alignment(demo_log, ReadConfig(workers=1), work_dir=tmp_path / "a")
     assert written and written[0].failed and written[0].messages == 20 and not written[0].path.exists()
     assert calls[-1] == PRED_TOPICS
@@ -181,7 +206,7 @@ def test_a_log_read_without_its_summary_is_spooled_in_file_order(tmp_path: Path,
 
     log = tmp_path / "x.mcap"
     _write_custom(log, tiny_messages(), summary=summary, repeat=repeat)
-    calls = _spy_reads(monkeypatch)
+    calls = _spy_reads(monkeypatch, tmp_path)
     spooled = run_alignment(log, ReadConfig(workers=2), work_dir=tmp_path / "a")
     assert len(calls) == 1
     monkeypatch.setattr(log_mod, "has_room", lambda *a, **k: False)

@@ -110,7 +110,13 @@ class _Decoders:
         return dec
 
 
-def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True, spool_dir: Path | None = None) -> LogContents:
+def read_log(
+    path: Path,
+    cfg: ReadConfig,
+    require_predictions: bool = True,
+    spool_dir: Path | None = None,
+    meanwhile: Callable[[], object] | None = None,
+) -> LogContents:
     """Read the channel list and the small channels of ``path``.
 
     With ``cfg.workers`` > 1, a complete summary and native small channels only, the log is read as
@@ -123,6 +129,9 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True, spoo
     (:mod:`replay.io.spool`), for :func:`iter_prediction_batches` to read instead of the log: unless the disk
     lacks room, the log is damaged (the second pass then reads the file and reports what it salvaged), or
     the predictions would be read on more processes than the small channels.
+
+    ``meanwhile`` is work for this process while worker processes read every range (see
+    :func:`replay.parallel.run_jobs`); it is not called when the log is read here, in one process.
 
     Raises:
         MissingChannelError: no track or no prediction channel; lists the channels found and ``--topic``.
@@ -164,6 +173,7 @@ def read_log(path: Path, cfg: ReadConfig, require_predictions: bool = True, spoo
                     spool_topics, spool_paths[i] if spool_topics else None,
                 ),
                 len(ranges),
+                meanwhile=meanwhile,
             )
             acc = native.TracksAccumulator.merged([p.tracks for p in parts], use_log_time=use_log_time)
         finally:
