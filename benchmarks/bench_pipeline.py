@@ -61,15 +61,18 @@ elif mode == "warm":
     # Compile (or load from numba's cache) the kernels once, outside the measurements.
     import numpy as np
     from replay import _kernels as K
-    z, i = np.zeros(2), np.zeros(1, np.int64)
-    K.project_in_window(*[z] * 12, np.zeros(1, np.int64), np.ones(1, np.int64), z[:1], 8.0, i, z[:1], z[:1], z[:1], z[:1], z[:1])
-    K.nearest_on_polyline(z, z, z + 1, z, z + 1, z, z)
-    if hasattr(K, "path_arc_windows"):  # the glue and start-lane kernels (absent in older trees)
-        K.path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros(1), 1.0, 1.0)
-        K.lane_candidates(np.zeros((1, 4)), np.array([0, 1]), np.zeros((1, 2)), np.ones((1, 2)), np.ones(1),
-                          np.zeros(1), np.zeros(1, np.int64), np.zeros((1, 2)), 1.0)
-    if hasattr(K, "interpolate_tracks"):  # the alignment kernel (absent in older trees)
-        K.interpolate_tracks(np.zeros(1, np.int64), np.array([0, 1]), np.zeros((1, 2)), np.zeros(1, np.int64), np.zeros(1, np.int64), 1)
+    if hasattr(K, "warm"):
+        K.warm()
+    else:  # older trees: the kernels one by one
+        z, i = np.zeros(2), np.zeros(1, np.int64)
+        K.project_in_window(*[z] * 12, np.zeros(1, np.int64), np.ones(1, np.int64), z[:1], 8.0, i, z[:1], z[:1], z[:1], z[:1], z[:1])
+        K.nearest_on_polyline(z, z, z + 1, z, z + 1, z, z)
+        if hasattr(K, "path_arc_windows"):  # the glue and start-lane kernels (absent in older trees)
+            K.path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros(1), 1.0, 1.0)
+            K.lane_candidates(np.zeros((1, 4)), np.array([0, 1]), np.zeros((1, 2)), np.ones((1, 2)), np.ones(1),
+                              np.zeros(1), np.zeros(1, np.int64), np.zeros((1, 2)), 1.0)
+        if hasattr(K, "interpolate_tracks"):  # the alignment kernel (absent in older trees)
+            K.interpolate_tracks(np.zeros(1, np.int64), np.array([0, 1]), np.zeros((1, 2)), np.zeros(1, np.int64), np.zeros(1, np.int64), 1)
     extra = {}
 elif mode == "pipeline":
     import tempfile
