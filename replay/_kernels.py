@@ -9,8 +9,8 @@ to force the numpy path (the tests toggle :func:`set_enabled`).
 What the kernel does differently: the numpy fast path proves, with precomputed per-segment certificates, that
 no other segment of a point's window is nearer than the one its walk found, because a dense search over the
 window would cost (points x segments) memory traffic. A compiled loop can search the window itself: the hint's
-segment and its neighbours, then outwards in runs of segments, skipping a run whose bounding circle is farther
-than the best so far (circles computed once per segment table). The skip keeps a margin far above float64
+segment and its neighbours, then outwards in runs of segments, skipping a run whose bounding capsule is farther
+than the best so far (capsules computed once per segment table). The skip keeps a margin far above float64
 rounding, so a skipped segment is provably farther and the result is exactly the dense float64 search's (lowest
 index on exact ties). No certificates are needed.
 
@@ -45,6 +45,10 @@ _PRUNE_REL = 1e-9
 # Segments per run bounded by one circle (see _run_circles): the search skips a run whose circle is farther than
 # the best segment so far.
 _RUN = 8
+# Segments per run bounded by one capsule (see _run_capsules), the projection's two levels: it tries to skip the
+# next _CAP_FAR segments at once, then the next _CAP_NEAR, before it evaluates them one by one.
+_CAP_NEAR = 4
+_CAP_FAR = 16
 
 
 def enabled() -> bool:
@@ -223,8 +227,88 @@ def run_circles(
 
 
 @_jit
+def _run_capsules(ax, ay, ux, uy, length, run, out):  # noqa: ANN001
+    """Capsule of each run of ``run`` segments ``k .. k + run - 1`` (cut at the table's end): ``out[k]`` is the
+    chord from the run's first start to its last end (x0, y0, unit x, unit y, length) and a radius holding every
+    segment of the run.
+
+    The radius is the largest distance of the run's end points from the chord: a segment is the hull of its ends
+    and the capsule is convex, so it holds the finite part of every segment of the run (an extrapolated route
+    end only up to its end vertex: the kernel evaluates those two segments on their own). A nearly straight run
+    has a thin capsule, so a point beside it is bounded by nearly its true distance, where a circle around the
+    run would reach half the run's length towards it. A chord shorter than 1e-9 m is the point at its start (a
+    disc). The radius is rounded up by far more than the rounding of the end points."""
+    n = ax.shape[0]
+    for k in range(n):
+        e = min(k + run, n) - 1
+        x0 = ax[k]
+        y0 = ay[k]
+        dx = ax[e] + length[e] * ux[e] - x0
+        dy = ay[e] + length[e] * uy[e] - y0
+        chord = np.sqrt(dx * dx + dy * dy)
+        cux = 1.0
+        cuy = 0.0
+        if chord > 1e-9:
+            cux = dx / chord
+            cuy = dy / chord
+        else:
+            chord = 0.0
+        r2 = 0.0
+        for i in range(k, e + 1):
+            for end in range(2):
+                wx = ax[i] + end * length[i] * ux[i] - x0
+                wy = ay[i] + end * length[i] * uy[i] - y0
+                t = wx * cux + wy * cuy
+                tc = min(max(t, 0.0), chord)
+                cr = cux * wy - cuy * wx
+                f = t - tc
+                r2 = max(r2, cr * cr + f * f)
+        out[k, 0] = x0
+        out[k, 1] = y0
+        out[k, 2] = cux
+        out[k, 3] = cuy
+        out[k, 4] = chord
+        out[k, 5] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9 * (1.0 + abs(x0) + abs(y0) + chord)
+
+
+def run_capsules(
+    ax: NDArrayFloat, ay: NDArrayFloat, ux: NDArrayFloat, uy: NDArrayFloat, length: NDArrayFloat, run: int
+) -> NDArrayFloat:
+    """Capsules holding the runs of ``run`` consecutive segments starting at each segment (compiled).
+
+    Args:
+        ax, ay, ux, uy, length: (S,) segment starts, unit tangents and lengths.
+        run: segments per run.
+
+    Returns:
+        (S, 6): chord start x, y, unit direction x, y, chord length and radius of the capsule of segments
+        ``k .. k + run - 1``.
+    """
+    out = np.empty((ax.shape[0], 6))
+    f64 = np.float64
+    _run_capsules(
+        np.ascontiguousarray(ax, f64), np.ascontiguousarray(ay, f64), np.ascontiguousarray(ux, f64),
+        np.ascontiguousarray(uy, f64), np.ascontiguousarray(length, f64), int(run), out,
+    )
+    return out
+
+
+@_jit_inline
+def _beyond(x, y, cap, k, reach):  # noqa: ANN001, ANN202
+    """Whether (x, y) is farther than ``reach`` from every segment of run k (its capsule ``cap[k]``)."""
+    wx = x - cap[k, 0]
+    wy = y - cap[k, 1]
+    t = wx * cap[k, 2] + wy * cap[k, 3]
+    tc = min(max(t, 0.0), cap[k, 4])
+    cr = cap[k, 2] * wy - cap[k, 3] * wx
+    e = t - tc
+    r = reach + cap[k, 5]
+    return cr * cr + e * e > r * r
+
+
+@_jit
 def _project_in_window(  # noqa: PLR0913
-    ax, ay, ux, uy, clip_lo, clip_hi, s_start, run_cx, run_cy, run_r, by_value, g_lo, g_hi, first, stop, route_len,
+    ax, ay, ux, uy, clip_lo, clip_hi, s_start, cap_near, cap_far, by_value, g_lo, g_hi, first, stop, route_len,
     band, route, qx, qy, w_lo, w_hi, hint, out_s, out_d,
 ):  # noqa: ANN001
     """For each point p, (s, d) on the nearest segment of its window, searched outwards from its hint's segment.
@@ -234,9 +318,9 @@ def _project_in_window(  # noqa: PLR0913
 
     1. The hint's segment j (the last starting at or before the hint) and its two neighbours, densely.
     2. The route's extrapolated first and last segments, if in the window (they are rays: no circle holds them).
-    3. Outwards from the block in runs of :data:`_RUN` segments: a run whose bounding circle (``run_*``, see
-       :func:`_run_circles`) is farther than the best so far by more than a margin far above rounding is
-       skipped whole; the others are evaluated segment by segment.
+    3. Outwards from the block: the next :data:`_CAP_FAR` segments are skipped at once when their capsule
+       (``cap_far``, see :func:`_run_capsules`) is farther than the best so far by more than a margin far above
+       rounding; else the next :data:`_CAP_NEAR` (``cap_near``); else those are evaluated one by one.
 
     So a skipped segment is provably farther than the best, and the result is the dense float64 search's.
     Window membership: with ``by_value`` (the table's g_lo and g_hi are non-decreasing, as they are unless a
@@ -317,18 +401,18 @@ def _project_in_window(  # noqa: PLR0913
             if d2 < best:  # last > best_j
                 best = d2
                 best_j = last
-        # 3. Runs outwards, skipped whole when their circle is farther than the best by more than tol.
+        # 3. Runs outwards, skipped whole when their capsule is farther than the best by more than tol.
         best_r = np.sqrt(best)
         tol = _PRUNE_ABS_M + _PRUNE_REL * (abs(x) + abs(y))
         k = b + 1
         while k <= k_hi and g_lo[k] <= x_hi:
-            reach = best_r + run_r[k] + tol
-            dx = x - run_cx[k]
-            dy = y - run_cy[k]
-            if dx * dx + dy * dy > reach * reach:
-                k += _RUN
+            if _beyond(x, y, cap_far, k, best_r + tol):
+                k += _CAP_FAR
                 continue
-            e = min(k + _RUN - 1, k_hi)
+            if _beyond(x, y, cap_near, k, best_r + tol):
+                k += _CAP_NEAR
+                continue
+            e = min(k + _CAP_NEAR - 1, k_hi)
             while k <= e and g_lo[k] <= x_hi:
                 d2 = _dist2(x, y, k, ax, ay, ux, uy, clip_lo, clip_hi)
                 if d2 < best or (d2 == best and k < best_j):
@@ -338,14 +422,14 @@ def _project_in_window(  # noqa: PLR0913
                 k += 1
         k = a - 1
         while k >= k_lo and g_hi[k] >= x_lo:
-            c = max(k - _RUN + 1, 0)  # the run c .. c + _RUN - 1 holds c .. k
-            reach = best_r + run_r[c] + tol
-            dx = x - run_cx[c]
-            dy = y - run_cy[c]
-            if dx * dx + dy * dy > reach * reach:
-                k -= _RUN
+            # The run c .. c + n - 1 holds c .. k (c is cut at the table's start).
+            if _beyond(x, y, cap_far, max(k - _CAP_FAR + 1, 0), best_r + tol):
+                k -= _CAP_FAR
                 continue
-            e = max(k - _RUN + 1, k_lo)
+            if _beyond(x, y, cap_near, max(k - _CAP_NEAR + 1, 0), best_r + tol):
+                k -= _CAP_NEAR
+                continue
+            e = max(k - _CAP_NEAR + 1, k_lo)
             while k >= e and g_hi[k] >= x_lo:
                 d2 = _dist2(x, y, k, ax, ay, ux, uy, clip_lo, clip_hi)
                 if d2 < best or (d2 == best and k < best_j):
@@ -389,7 +473,7 @@ def project_in_window(
     w_lo: NDArrayFloat,
     w_hi: NDArrayFloat,
     hint: NDArrayFloat,
-    runs: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, bool] | None = None,
+    runs: tuple[NDArrayFloat, NDArrayFloat, bool] | None = None,
 ) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Frenet (s, d) of each point on the nearest segment of its window, searched from the hint (compiled).
 
@@ -397,7 +481,7 @@ def project_in_window(
         ax, ay, ux, uy, clip_lo, clip_hi: (S,) segment starts, unit tangents and along-segment clip bounds
             (-inf / +inf on the extrapolated ends of a route).
         s_start: (S,) route s at each segment's start vertex (continuous along each route).
-        s_begin, s_end: unused (the search prunes by :func:`run_circles`); kept for callers of the old signature.
+        s_begin, s_end: unused (the search prunes by :func:`run_capsules`); kept for callers of the old signature.
         g_start, g_lo, g_hi: (S,) the global s axis of ``frenet._Segments`` (window candidates).
         first, stop: (R,) each route's segments are ``first[r]:stop[r]``.
         route_len: (R,) route lengths.
@@ -418,12 +502,12 @@ def project_in_window(
     f64 = np.float64
     if runs is None:
         # The segment lengths are the finite upper clip bounds; a route's last segment is a ray, evaluated on its
-        # own, so its length in a circle does not matter.
+        # own, so its length in a capsule does not matter.
         clip = np.asarray(clip_hi, f64)
         runs = segment_runs(ax, ay, ux, uy, np.where(np.isfinite(clip), clip, 0.0), g_lo, g_hi)
-    run_cx, run_cy, run_r, by_value = runs
+    cap_near, cap_far, by_value = runs
     _project_in_window(
-        ax, ay, ux, uy, clip_lo, clip_hi, s_start, run_cx, run_cy, run_r, bool(by_value), g_lo, g_hi,
+        ax, ay, ux, uy, clip_lo, clip_hi, s_start, cap_near, cap_far, bool(by_value), g_lo, g_hi,
         np.ascontiguousarray(first, np.int64), np.ascontiguousarray(stop, np.int64), np.ascontiguousarray(route_len, f64),
         float(band), np.ascontiguousarray(route, np.int64),
         np.ascontiguousarray(qx, f64), np.ascontiguousarray(qy, f64), np.ascontiguousarray(w_lo, f64),
@@ -440,7 +524,7 @@ def segment_runs(
     length: NDArrayFloat,
     g_lo: NDArrayFloat,
     g_hi: NDArrayFloat,
-) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, bool]:
+) -> tuple[NDArrayFloat, NDArrayFloat, bool]:
     """What :func:`project_in_window` needs of a segment table beyond the table itself (compute once per table).
 
     Args:
@@ -448,14 +532,16 @@ def segment_runs(
         g_lo, g_hi: (S,) the global s-ranges of the segments.
 
     Returns:
-        :func:`run_circles`' (S,) centres x, y and radii, and whether g_lo and g_hi are both non-decreasing (then
-        window membership is decided by value, see :func:`_project_in_window`).
+        :func:`run_capsules` (S, 6) of the runs of :data:`_CAP_NEAR` and of :data:`_CAP_FAR` segments, and
+        whether g_lo and g_hi are both non-decreasing (then window membership is decided by value, see
+        :func:`_project_in_window`).
     """
-    cx, cy, r = run_circles(ax, ay, ux, uy, length)
+    near = run_capsules(ax, ay, ux, uy, length, _CAP_NEAR)
+    far = run_capsules(ax, ay, ux, uy, length, _CAP_FAR)
     g_lo = np.asarray(g_lo, np.float64)
     g_hi = np.asarray(g_hi, np.float64)
     by_value = bool(np.all(g_lo[1:] >= g_lo[:-1]) and np.all(g_hi[1:] >= g_hi[:-1]))
-    return cx, cy, r, by_value
+    return near, far, by_value
 
 
 @_jit_inline

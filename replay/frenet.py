@@ -52,8 +52,8 @@ Conventions, and why:
   And for points millions of metres off their route, where the float32 screen cannot separate candidates.
 * **The compiled path** (optional: :mod:`replay._kernels`, numba). When numba is installed, every projection
   goes through one compiled loop instead (:func:`_project_compiled`): the brute force's windows, the float64
-  nearest segment (searched from the hint outwards, skipping runs of 8 segments whose bounding circle is
-  farther than the best so far by a margin far above rounding), and the same (s, d) arithmetic, so its results
+  nearest segment (searched from the hint outwards, skipping runs of 16 or 4 segments whose bounding capsule
+  is farther than the best so far by a margin far above rounding), and the same (s, d) arithmetic, so its results
   are the brute force's. It needs no certificates. ``tests/test_kernels.py`` holds the two paths to each other.
 * **Window arithmetic.** Arc lengths are summed from sqrt(dx^2 + dy^2) (np.hypot before: 4x slower, the same
   to an ulp) and the fast path meets windows in route s exactly (the brute force on the global axis, rounded by
@@ -468,8 +468,8 @@ def _project_compiled(
     windows, the same float64 nearest segment (lowest index on exact ties) and the same (s, d) arithmetic.
 
     The search starts at the hint's segment (the window's first without a hint) and skips runs of segments whose
-    bounding circle is farther than the best so far, so it evaluates a handful of segments per point and needs
-    no certificates. The circles are computed once per segment table (cached with it).
+    bounding capsule is farther than the best so far, so it evaluates a handful of segments per point and needs
+    no certificates. The capsules are computed once per segment table (cached with it).
     """
     p = pts.shape[0]
     if p == 0:

@@ -215,11 +215,11 @@ def test_compiled_exact_ties_rays_and_search_by_index(offset: tuple) -> None:
                     seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band, route, grid[:, 0], grid[:, 1],
                     lo, hi, hint)
             runs = _kernels.segment_runs(seg.ax, seg.ay, seg.ux, seg.uy, seg.length, seg.g_lo, seg.g_hi)
-            assert runs[3]  # this table's global axis is monotone: membership by value
+            assert runs[2]  # this table's global axis is monotone: membership by value
             for by_value in (True, False):
-                s, d = _kernels.project_in_window(*args, runs=(*runs[:3], by_value))
+                s, d = _kernels.project_in_window(*args, runs=(*runs[:2], by_value))
                 _bitwise(want, np.stack([s, d], axis=1), name=f"route {r}, by_value {by_value}")
-            s, d = _kernels.project_in_window(*args)  # circles computed by the wrapper
+            s, d = _kernels.project_in_window(*args)  # capsules computed by the wrapper
             _bitwise(want, np.stack([s, d], axis=1), name=f"route {r}, default runs")
 
 
@@ -386,3 +386,30 @@ def test_warm_loads_every_kernel_of_the_pass_with_its_signatures(demo_log: Path)
     warmed, new = out.stdout.splitlines()[-2:]
     assert "_project_in_window" in warmed and "_interpolate_tracks" in warmed and "_lane_candidates" in warmed
     assert new == "[]", f"kernels or signatures the pass used that warm did not load: {new}"
+
+
+@needs_numba
+def test_run_capsules_hold_their_segments_and_are_thin_on_straight_runs() -> None:
+    """Every point of every segment of a run lies within the run's capsule radius of its chord (random
+    polylines, runs cut at the table's end); a straight run's capsule is its chord with a radius of rounding."""
+    rng = np.random.default_rng(3)
+    xy = np.cumsum(rng.normal(size=(60, 2)) * 3, axis=0) + np.array([512_345.0, 5_412_345.0])
+    d = np.diff(xy, axis=0)
+    length = np.hypot(d[:, 0], d[:, 1])
+    ax, ay, ux, uy = xy[:-1, 0], xy[:-1, 1], d[:, 0] / length, d[:, 1] / length
+    for run in (4, 16):
+        cap = _kernels.run_capsules(ax, ay, ux, uy, length, run)
+        assert cap.shape == (59, 6)
+        f = np.linspace(0, 1, 11)
+        for k in range(59):
+            seg = np.arange(k, min(k + run, 59))
+            pts = (xy[seg][:, None] + f[None, :, None] * d[seg][:, None]).reshape(-1, 2)
+            w = pts - cap[k, :2]
+            t = np.clip(w @ cap[k, 2:4], 0, cap[k, 4])
+            dist = np.hypot(*(w - t[:, None] * cap[k, 2:4]).T)
+            assert dist.max() <= cap[k, 5], (run, k)
+    line = np.stack([np.arange(20.0), np.zeros(20)], axis=1)
+    cap = _kernels.run_capsules(line[:-1, 0], line[:-1, 1], np.ones(19), np.zeros(19), np.ones(19), 4)
+    np.testing.assert_array_equal(cap[0, :5], [0.0, 0.0, 1.0, 0.0, 4.0])
+    np.testing.assert_array_equal(cap[17, :5], [17.0, 0.0, 1.0, 0.0, 2.0])  # cut at the table's end
+    assert (cap[:, 5] < 1e-7).all()
