@@ -84,14 +84,16 @@ def test_start_state_at_t0():
 # ------------------------------------------------------------------------------------------------------
 
 
-def _blocked_accumulator(monkeypatch: pytest.MonkeyPatch, spill: bool):  # noqa: ANN202
-    """7 frames of 3 agents in blocks of 4 rows, then a hand-written float64 message; and the frames."""
+def _blocked_accumulator(monkeypatch: pytest.MonkeyPatch, spill: bool, stage: int = 256):  # noqa: ANN202
+    """7 frames of 3 agents in blocks of 4 rows, then a hand-written float64 message; and the frames. Messages
+    go into the blocks ``stage`` at a time."""
     import orjson
 
     from replay.io import native
     from replay.io.row_blocks import RowBlocks
 
     monkeypatch.setattr(RowBlocks, "BLOCK_ROWS", 4)
+    monkeypatch.setattr(native.TracksAccumulator, "STAGE_MESSAGES", stage)
     acc = native.TracksAccumulator(spill=spill)
     rng = np.random.default_rng(0)
     frames = []
@@ -109,12 +111,15 @@ def _blocked_accumulator(monkeypatch: pytest.MonkeyPatch, spill: bool):  # noqa:
     return acc, frames
 
 
+@pytest.mark.parametrize("stage", [1, 3, 256], ids=["each-message", "three-at-a-time", "all-at-once"])
 @pytest.mark.parametrize("spill", [False, True], ids=["in-memory", "spilled"])
-def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.MonkeyPatch, spill: bool) -> None:
+def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.MonkeyPatch, spill: bool, stage: int) -> None:
     """Rows collected across several small blocks (kept or spilled to disk) build the same Tracks as the packed
-    float32 values say; a hand-written message with nested float64 arrays keeps its float64 precision (the
-    column is widened, blocks spilled before it included)."""
-    acc, frames = _blocked_accumulator(monkeypatch, spill)
+    float32 values say, however many messages are staged before they are copied into the blocks; a
+    hand-written message with nested float64 arrays and no heading keeps its float64 precision (the column is
+    widened, blocks spilled before it included) and gets NaN headings."""
+    acc, frames = _blocked_accumulator(monkeypatch, spill, stage)
+    assert acc.rows == 21  # staged rows count
     tr = acc.build()
     assert acc.messages == 8
     assert tr.agent_ids.tolist() == ["a", "b", "c", "d"]

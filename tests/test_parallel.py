@@ -45,7 +45,7 @@ def test_with_work_meanwhile_every_job_runs_on_a_worker_while_this_process_does_
     seen, done = [], []
     out = run_jobs(_pid_with_progress, 2, seen.append, meanwhile=lambda: done.append(os.getpid()))
     assert [i for i, _ in out] == [0, 1]
-    assert all(pid != os.getpid() for _, pid in out) and out[0][1] != out[1][1]
+    assert all(pid != os.getpid() for _, pid in out)  # (a quick job may leave both to one worker)
     assert done == [os.getpid()] and sorted(seen) == [1, 2]
     assert mp.active_children() == []
     # One job: nothing is forked, and the work runs here first.

@@ -134,6 +134,13 @@ class TracksAccumulator:
         self._last_cat_codes = np.zeros(0, np.int16)
         self._ego: set[str] = set()
         self.messages = 0
+        # Decoded messages wait here and go into the blocks :data:`STAGE_MESSAGES` at a time: one concatenation
+        # per column for all of them, instead of seven small copies per message.
+        self._staged: list[tuple] = []
+        self._staged_rows = 0
+
+    STAGE_MESSAGES = 256
+    """Messages decoded before their rows are copied into the blocks together."""
 
     def _id_codes(self, ids: list) -> np.ndarray:
         if ids != self._last_ids:
@@ -168,24 +175,40 @@ class TracksAccumulator:
         cat = obj.get("category") or ["unknown"] * n
         if len(cat) != n:
             raise LogFormatError(f"{_where(msg)}: field 'category' has {len(cat)} entries for {n} ids")
-        id_codes = self._id_codes(ids)
-        cat_codes = self._cat_codes(cat)
-        r = self._rows.append(n)
-        r["id"][:] = id_codes
-        r["t"][:] = t
-        r["xy"][:] = xy
-        r["yaw"][:] = yaw
-        r["v"][:] = v
-        r["size"][:] = size
-        r["cat"][:] = cat_codes
+        self._staged.append((n, t, self._id_codes(ids), xy, yaw, v, size, self._cat_codes(cat)))
+        self._staged_rows += n
         if obj.get("ego_id"):
             self._ego.add(str(obj["ego_id"]))
         self.messages += 1
+        if len(self._staged) >= self.STAGE_MESSAGES:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Copy the staged messages' rows into the blocks, in arrival order."""
+        staged = self._staged
+        if not staged:
+            return
+        counts = [m[0] for m in staged]
+        r = self._rows.append(self._staged_rows)
+        r["id"][:] = np.concatenate([m[2] for m in staged])
+        r["t"][:] = np.repeat(np.array([m[1] for m in staged], dtype=np.int64), counts)
+        for col, i in (("xy", 3), ("yaw", 4), ("v", 5), ("size", 6)):
+            parts = [m[i] for m in staged]
+            if all(isinstance(a, np.ndarray) for a in parts):
+                r[col][:] = np.concatenate(parts)
+            else:  # a field absent from some message: NaN rows there
+                at = 0
+                for n, a in zip(counts, parts):
+                    r[col][at : at + n] = a
+                    at += n
+        r["cat"][:] = np.concatenate([m[7] for m in staged])
+        self._staged = []
+        self._staged_rows = 0
 
     @property
     def rows(self) -> int:
         """Observation rows collected so far."""
-        return self._rows.rows
+        return self._rows.rows + self._staged_rows
 
     def _names(self) -> tuple[np.ndarray, NDArrayInt]:
         """Agent ids in sorted order (as Tracks keeps them), and the rank of each arrival code in it."""
@@ -211,6 +234,7 @@ class TracksAccumulator:
 
     def build(self) -> Tracks:
         """All rows as :class:`Tracks`, sorted by (agent, t)."""
+        self._flush()
         if self._rows.rows == 0:
             return Tracks.from_rows(
                 np.zeros(0, str), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
@@ -226,15 +250,19 @@ class TracksAccumulator:
         index is the same in every window and in the whole log); agents not observed in the window have
         empty tracks. Call it once every message is added.
         """
+        self._flush()
         names, rank = self._names()
         return lambda t_lo, t_hi: self._tracks(names, rank, self._rows.select(t_lo, t_hi))
 
     def close(self) -> None:
         """Delete the spilled rows."""
+        self._staged = []
+        self._staged_rows = 0
         self._rows.close()
 
     def finish(self) -> TracksPart:
         """Everything collected, on disk, for :meth:`merged` in another process (made with ``spill_path``)."""
+        self._flush()
         return TracksPart(self._rows.finish(), list(self._id_code), list(self._cat_code), frozenset(self._ego), self.messages)
 
     @classmethod

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import math
 from typing import Any
 
 import numpy as np
@@ -56,16 +57,14 @@ def unpack(
     if isinstance(value, dict):
         try:
             dt = _DTYPES[value["dtype"]]
-            declared = tuple(int(s) for s in value["shape"])
+            declared = tuple(map(int, value["shape"]))
             data = value["data"]
             raw = _b64decode(data)
         except KeyError as exc:
             raise PackedError(f"field {field}: packed array lacks {exc} or has an unknown dtype") from None
         except (TypeError, ValueError, binascii.Error) as exc:
             raise PackedError(f"field {field}: packed array is malformed ({exc})") from None
-        n = 1
-        for d in declared:
-            n *= d
+        n = math.prod(declared)
         if len(raw) != n * dt.itemsize or n < 0:
             raise PackedError(
                 f"field {field}: {len(raw)} bytes do not match shape {list(declared)} of {value['dtype']} "
@@ -81,7 +80,7 @@ def unpack(
             raise PackedError(f"field {field}: nested array is ragged or not numeric") from None
     else:
         raise PackedError(f"field {field}: expected a packed array or nested list, got {type(value).__name__}")
-    if shape is not None:
+    if shape is not None and out.shape != shape:  # (the same shape: the usual case, one comparison)
         if out.ndim != len(shape) or any(w is not None and g != w for g, w in zip(out.shape, shape)):
             want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
             raise PackedError(f"field {field}: shape {out.shape} contradicts the message, which implies {want}")
