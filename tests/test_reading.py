@@ -228,3 +228,65 @@ def test_stacking_pads_k_with_nan_and_a_false_mask() -> None:
     np.testing.assert_array_equal(b.xy_m[4, 1], mixed[2].xy_m[2].astype(np.float64))
     assert np.isnan(b.xy_m[3, 1:]).all() and b.mode_prob[3, 1:].tolist() == [0.0, 0.0]
     assert a.t0_ns.tolist() == [10, 10, 20] and a.agent_id.tolist() == ["a0", "a1", "a0"]
+
+
+def _overlapping_log(path: Path, compression: CompressionType) -> None:
+    """Three channels, 600 messages written out of log-time order in 2 kB chunks (so chunks overlap in time),
+    with log times shared across channels and chunks."""
+    rng = np.random.default_rng(11)
+    with path.open("wb") as f:
+        w = Writer(f, chunk_size=2048, compression=compression)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        ch = [w.register_channel(f"/c{i}", "json", sid) for i in range(3)]
+        times = np.repeat(np.arange(200) * 1_000_000, 3)
+        times = times + rng.integers(-40, 40, times.size) * 1_000_000  # out of order by up to 80 ms
+        for i, t in enumerate(times.tolist()):
+            w.add_message(ch[i % 3], max(t, 0), b'{"i": %d}' % i + b" " * int(rng.integers(0, 60)), i, sequence=i)
+        w.finish()
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE], ids=["zstd", "lz4", "none"])
+def test_the_indexed_reader_yields_what_mcaps_seeking_reader_yields(tmp_path: Path, compression: CompressionType) -> None:
+    """The chunk-index reader (replay.io.mcap_source._indexed_messages) against mcap's SeekingReader: the
+    same messages, fields and order (log time, then chunk, then place in the chunk) for every topic set and
+    range, on chunks that overlap in time; and on a damaged chunk, the same messages before the same kind of
+    error."""
+    from mcap.reader import SeekingReader
+
+    from replay.io.mcap_source import DAMAGE_ERRORS, _indexed_messages, read_summary
+
+    log = tmp_path / "o.mcap"
+    _overlapping_log(log, compression)
+    summary, _ = read_summary(log)
+    assert len(summary.chunk_indexes) > 10
+    spans = sorted((ci.message_start_time, ci.message_end_time) for ci in summary.chunk_indexes)
+    assert any(a[1] >= b[0] for a, b in zip(spans, spans[1:]))  # chunks overlap in time
+
+    def rows(it) -> list[tuple]:  # noqa: ANN001
+        return [(c.id, m.log_time, m.publish_time, m.sequence, m.data, s.id) for s, c, m in it]
+
+    for topics in (None, {"/c1"}, {"/c0", "/c2"}, {"/none"}):
+        for start, end in ((None, None), (50_000_000, 120_000_000), (None, 3_000_000), (199_000_000, None), (7, 7)):
+            with log.open("rb") as f:
+                want = rows(SeekingReader(f, validate_crcs=True).iter_messages(
+                    topics=topics, log_time_order=True, starting_at=start, ending_before=end))
+            with log.open("rb") as f:
+                got = rows(_indexed_messages(f, summary, topics, start, end))
+            assert got == want, (topics, start, end)
+            assert len(want) > 0 or topics == {"/none"} or start == end
+    # A damaged chunk: both stop there, after the same messages.
+    data = bytearray(log.read_bytes())
+    ci = summary.chunk_indexes[5]
+    data[ci.chunk_start_offset + ci.chunk_length - 20] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    outs = []
+    for make in (lambda f: SeekingReader(f, validate_crcs=True).iter_messages(log_time_order=True),
+                 lambda f: _indexed_messages(f, summary, None, None, None)):
+        got = []
+        with bad.open("rb") as f, pytest.raises(DAMAGE_ERRORS):
+            for s, c, m in make(f):
+                got.append((c.id, m.log_time, m.data))
+        outs.append(got)
+    assert outs[0] == outs[1] and len(outs[0]) > 0

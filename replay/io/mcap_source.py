@@ -13,23 +13,29 @@ This is the only module that opens input logs. It never writes to them.
 
 from __future__ import annotations
 
+import heapq
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
-from mcap.exceptions import McapError
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError, UnsupportedCompressionError
 from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import CRCValidationError
 from mcap.summary import Summary
 
 from replay.errors import InputError, LogFormatError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
-# Everything a damaged file can raise while its records are parsed or decompressed (used by every reader).
-DAMAGE_ERRORS = (McapError, struct.error, EOFError, ValueError, zlib.error, RuntimeError, OSError, KeyError)
+# Everything a damaged file can raise while its records are parsed or decompressed (used by every reader):
+# zstandard's ZstdError derives from Exception alone (a corrupted zstd chunk); lz4 raises RuntimeError.
+DAMAGE_ERRORS = (McapError, struct.error, EOFError, ValueError, zlib.error, RuntimeError, OSError, KeyError, zstandard.ZstdError)
 
 
 @dataclass
@@ -91,6 +97,83 @@ def read_summary(path: Path) -> tuple[Summary | None, str]:
     return (summary, "") if not reason else (None, reason)
 
 
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_OP_MESSAGE = 0x05
+
+
+def _chunk_records(f: BinaryIO, offset: int) -> bytes:
+    """The decompressed records of the chunk at ``offset``, its CRC checked (``mcap``'s get_chunk_data_stream)."""
+    f.seek(offset + 1 + 8)
+    chunk = Chunk.read(ReadDataStream(f))
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        try:
+            import lz4.frame  # noqa: PLC0415
+        except ImportError:
+            raise UnsupportedCompressionError("lz4") from None
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise UnsupportedCompressionError(chunk.compression)
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
+    return data
+
+
+def _indexed_messages(
+    f: BinaryIO, summary: Summary, topics: set[str] | None, start: int | None, end: int | None
+) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """What ``mcap``'s ``SeekingReader.iter_messages(topics, log_time_order=True, starting_at=start,
+    ending_before=end)`` yields, in the same order, CRCs checked: (log time, chunk offset, place in the chunk).
+
+    The library parses every record of a chunk into an object through a byte stream and orders messages by a
+    Python comparison; here a chunk's records are sliced out of its bytes and ordered by tuples. Same chunks
+    (those the chunk index says meet the range and the topics), same filter, same errors (a damaged chunk
+    raises when it is reached, after every message ordered before it)."""
+    wanted = None if topics is None else {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+    heap: list[tuple] = []
+    for i, ci in enumerate(summary.chunk_indexes):
+        if start is not None and ci.message_end_time < start:
+            continue
+        if end is not None and ci.message_start_time >= end:
+            continue
+        if wanted is not None and ci.message_index_offsets and wanted.isdisjoint(ci.message_index_offsets):
+            continue
+        heap.append((ci.message_start_time, ci.chunk_start_offset, -1, i, None))
+    heapq.heapify(heap)
+    chunk_indexes = summary.chunk_indexes
+    lo = -1 if start is None else start
+    hi = 1 << 64 if end is None else end
+    unpack_record, unpack_message = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    while heap:
+        item = heapq.heappop(heap)
+        if item[2] >= 0:
+            yield item[4]
+            continue
+        offset = chunk_indexes[item[3]].chunk_start_offset
+        data = _chunk_records(f, offset)
+        pos, size, index = 0, len(data), 0
+        while pos < size:
+            op, length = unpack_record(data, pos)
+            if op == _OP_MESSAGE:
+                cid, seq, log_time, publish_time = unpack_message(data, pos + 9)
+                if (wanted is None or cid in wanted) and lo <= log_time < hi:
+                    channel = summary.channels[cid]
+                    schema = summary.schemas[channel.schema_id] if channel.schema_id else None
+                    msg = Message(channel_id=cid, sequence=seq, log_time=log_time, publish_time=publish_time,
+                                  data=data[pos + 31 : pos + 9 + length])
+                    heapq.heappush(heap, (log_time, offset, index, 0, (schema, channel, msg)))
+            pos += 9 + length
+            index += 1
+        if pos != size:
+            raise McapError(f"the chunk at byte {offset} ends inside a record")
+
+
 def iter_messages(
     path: Path,
     topics: Iterable[str] | None,
@@ -123,14 +206,10 @@ def iter_messages(
     with path.open("rb") as f:
         if time_range is not None:
             report.reader = "seeking (time range)"
-            start, end = time_range
-            it: Iterator = SeekingReader(f, validate_crcs=True).iter_messages(
-                topics=wanted, log_time_order=True, starting_at=start, ending_before=end
-            )
+            it: Iterator = _indexed_messages(f, summary, wanted, *time_range)
         elif summary is not None and log_time_order:
             report.reader = "seeking"
-            reader = SeekingReader(f, validate_crcs=True)
-            it = reader.iter_messages(topics=wanted, log_time_order=True)
+            it = _indexed_messages(f, summary, wanted, None, None)
         elif summary is not None:
             # File order: the non-seeking reader yields chunk by chunk. (The seeking reader in file order
             # queues every chunk before the first message, holding the whole log in memory.)
