@@ -121,14 +121,21 @@ def classes_from_tags(
     if len(tags) == 0:
         return cls.astype(np.int8), np.zeros(b, dtype=bool)
     tag_cls, tag_prio = _tag_codes(tags, scenario_map)
-    agent_id = np.asarray(agent_id).astype(str)
+    # The batch's agents as codes into its sorted unique ids: a tag's agents become a lookup table of those,
+    # instead of a string comparison of every instance with them (np.isin) per tag.
+    names, code = np.unique(np.asarray(agent_id).astype(str), return_inverse=True)
+    code = code.reshape(-1)
     # One vectorised pass per tag that overlaps the batch's time range: a batch spans seconds, so only the
     # few tags of those seconds are visited, however long the log.
     overlapping = np.flatnonzero((tags.start_ns <= t0_ns.max(initial=np.iinfo(np.int64).min)) & (tags.end_ns >= t0_ns.min(initial=np.iinfo(np.int64).max)))
-    for g in overlapping:
+    for g in overlapping if b else ():
         active = (t0_ns >= tags.start_ns[g]) & (t0_ns <= tags.end_ns[g])
         if tags.agent_ids[g]:
-            active &= np.isin(agent_id, np.asarray(tags.agent_ids[g], dtype=str))
+            ids = np.asarray(tags.agent_ids[g], dtype=str)
+            pos = np.minimum(np.searchsorted(names, ids), names.shape[0] - 1)
+            member = np.zeros(names.shape[0], dtype=bool)
+            member[pos[names[pos] == ids]] = True
+            active &= member[code]
         better = active & (tag_prio[g] > best)
         best[better] = tag_prio[g]
         cls[better] = tag_cls[g]

@@ -54,6 +54,36 @@ def test_priority_agent_tags_and_scene_tags():
     assert tagged.tolist() == [True, True, True, True, True, True, False]
 
 
+def test_agent_tags_match_exactly_the_named_agents_of_a_batch():
+    """Random tags naming agents in and out of the batch (ids sorting before, between and after the batch's)
+    against a per-instance reference: the highest-priority active tag wins, scene tags apply to all."""
+    from replay.scenarios import PRIORITY
+
+    rng = np.random.default_rng(4)
+    pool = ["a1", "a10", "a2", "b", "c7", "zz", "0x", "m"]
+    names = ["starting_left_turn", "changing_lane_to_left", "traversing_roundabout", "following_lane_with_lead"]
+    rows = []
+    for _ in range(60):
+        start = int(rng.integers(0, 100))
+        who = [] if rng.random() < 0.2 else list(rng.choice(pool, int(rng.integers(1, 4)), replace=False))
+        rows.append((str(rng.choice(names)), start, start + int(rng.integers(0, 30)), who))
+    tags = _tags(*rows)
+    agent = rng.choice(["a1", "a2", "b", "m", "q"], 300)
+    t0 = rng.integers(-5, 140, 300).astype(np.int64)
+    cls, tagged = classes_from_tags(tags, ScenarioMap(), agent, t0)
+    for i in range(300):
+        active = [g for g, r in enumerate(rows) if r[1] <= t0[i] <= r[2] and (not r[3] or agent[i] in r[3])]
+        assert tagged[i] == bool(active)
+        if active:
+            prio = [PRIORITY[ScenarioMap().classify(rows[g][0])] for g in active]
+            assert cls[i] == ScenarioMap().classify(rows[active[int(np.argmax(prio))]][0])
+        else:
+            assert cls[i] == C.NORMAL_DRIVING
+    assert tagged.sum() > 100 and (~tagged).sum() > 10
+    empty = classes_from_tags(tags, ScenarioMap(), np.array([], str), np.array([], np.int64))
+    assert empty[0].shape == (0,) and empty[1].shape == (0,)
+
+
 def test_override_file_comes_first(tmp_path):
     path = tmp_path / "map.json"
     path.write_text('{"patterns": [["following_lane_*", "lane_change"]]}')
