@@ -13,7 +13,7 @@ import pytest
 from replay.config import ReadConfig
 from replay.io import log as log_mod
 from replay.io.aligned_store import read_arrow, store_parts
-from replay.io.spool import SpoolWriter, has_room, read_spool
+from replay.io.spool import SpoolWriter, has_room, read_spool, segment_path
 from replay.parallel import can_fork
 from replay.pipeline import run_alignment
 
@@ -27,15 +27,48 @@ def test_spool_round_trip_and_a_cut_file_is_an_error(tmp_path: Path) -> None:
     for r in recs:
         w.append(*r)
     w.close()
-    assert w.messages == 3
-    assert [(c, m.log_time, m.data) for c, m in read_spool(path)] == recs
-    assert path.stat().st_size == 3 * 14 + 100_008
-    path.write_bytes(path.read_bytes()[:-3])
-    with pytest.raises(ValueError, match=r"p\.spool: spool file ends inside a message of channel 65535"):
-        list(read_spool(path))
-    path.write_bytes(path.read_bytes()[:20])
+    assert w.messages == 3 and w.segments == 1
+    assert [(c, m.log_time, m.data) for c, m in read_spool(path, 1)] == recs
+    seg = segment_path(path, 0)
+    assert seg.name == "p.spool.0000" and seg.stat().st_size == 3 * 14 + 100_008
+    seg.write_bytes(seg.read_bytes()[:-3])
+    with pytest.raises(ValueError, match=r"p\.spool\.0000: spool file ends inside a message of channel 65535"):
+        list(read_spool(path, 1))
+    seg.write_bytes(seg.read_bytes()[:20])
     with pytest.raises(ValueError, match="ends inside a record header"):
-        list(read_spool(path))
+        list(read_spool(path, 1))
+
+
+def test_a_spool_is_cut_into_segments_that_a_consuming_read_deletes(tmp_path: Path, monkeypatch) -> None:
+    """Once a segment holds SEGMENT_BYTES a spool starts the next file; reading it back gives every record in
+    order, and a consuming read deletes each segment once read (the one being read is still there); a
+    missing segment is an error naming it."""
+    from replay.io import spool as spool_mod
+
+    monkeypatch.setattr(spool_mod, "SEGMENT_BYTES", 1000)
+    path = tmp_path / "q.spool"
+    recs = [(i % 3, i, bytes([i]) * 300) for i in range(20)]  # 314 bytes a record: 4 fill a segment
+
+    def write() -> SpoolWriter:
+        w = SpoolWriter(path)
+        for r in recs:
+            w.append(*r)
+        w.close()
+        return w
+
+    w = write()
+    assert w.segments == 5 and [segment_path(path, j).stat().st_size for j in range(5)] == [4 * 314] * 5
+    assert [(c, m.log_time, m.data) for c, m in read_spool(path, 5)] == recs  # not consuming: all still there
+    seen = []
+    for c, m in read_spool(path, 5, consume=True):
+        seen.append((c, m.log_time, m.data))
+        now = (len(seen) - 1) // 4  # the segment this record came from
+        assert [segment_path(path, j).exists() for j in range(5)] == [j >= now for j in range(5)]
+    assert seen == recs and not list(tmp_path.glob("q.spool*"))
+    write()
+    segment_path(path, 2).unlink()
+    with pytest.raises(ValueError, match=r"q\.spool\.0002: spool segment 3 of 5 is missing"):
+        list(read_spool(path, 5))
 
 
 def test_room_needs_three_times_the_spool_and_a_reserve(tmp_path: Path, monkeypatch) -> None:
@@ -186,7 +219,7 @@ def test_a_spool_that_cannot_be_written_falls_back_to_reading_the_log(demo_log: 
     monkeypatch.setattr(spool_mod.SpoolWriter, "__init__", init)
     calls = _spy_reads(monkeypatch, tmp_path)
     full = run_alignment(demo_log, ReadConfig(workers=1), work_dir=tmp_path / "a")
-    assert written and written[0].failed and written[0].messages == 20 and not written[0].path.exists()
+    assert written and written[0].failed and written[0].messages == 20 and not list((tmp_path / "a").rglob("*.spool*"))
     assert calls[-1] == PRED_TOPICS
     monkeypatch.setattr(spool_mod.SpoolWriter, "__init__", real_init)
     monkeypatch.setattr(log_mod, "has_room", lambda *a, **k: False)

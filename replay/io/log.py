@@ -162,6 +162,7 @@ def read_log(
     spool_paths = [spool_dir / f"predictions{i:03d}.spool" for i in range(len(ranges))] if spool_topics else []
     spool_channels: dict[int, tuple] = {}
     spool_failed = False
+    spool_segments = [0] * len(spool_paths)
     if len(ranges) > 1:
         # Consecutive stretches of the log on worker processes: each spills its tracks to a file of its own,
         # adopted here. (Autoware tracks are held in memory: read in one process.)
@@ -190,6 +191,7 @@ def read_log(
             report.truncated |= p.truncated
             spool_channels.update(p.spool_channels)
             spool_failed |= p.spool_failed
+        spool_segments = [p.spool_segments for p in parts] if spool_topics else []
     else:
         acc = native.TracksAccumulator(use_log_time=use_log_time, spill=True)
         aw_tracks = autoware.AutowareTracks(use_log_time=use_log_time)
@@ -200,12 +202,12 @@ def read_log(
             if writer is not None:
                 writer.close()
                 spool_failed = writer.failed
-    spool = Spool(ranges, spool_paths, spool_channels) if spool_topics else None
+                spool_segments = [writer.segments]
+    spool = Spool(ranges, spool_paths, spool_channels, spool_segments) if spool_topics else None
     if spool is not None and (report.truncated or spool_failed):
         # A damaged log: the second pass reads the file itself, and reports what it salvaged. (Or a spool
         # could not be written: the second pass reads the log.)
-        for sp in spool_paths:
-            sp.unlink(missing_ok=True)
+        spool.remove()
         spool = None
     lane_map = _load_map(path, map_msgs, aw_map, cfg, report)
     if aw_tracks.num_rows:  # Autoware tracks are held in memory: no windows
@@ -259,6 +261,7 @@ class _SmallPart:
     truncated: bool
     spool_channels: dict[int, tuple]
     spool_failed: bool
+    spool_segments: int = 0
 
 
 def _read_small(
@@ -282,7 +285,10 @@ def _read_small(
         if writer is not None:
             writer.close()
     failed = writer is not None and writer.failed
-    return _SmallPart(acc.finish(), map_msgs, tag_msgs, report.warnings, report.messages_read, report.truncated, channels, failed)
+    segments = writer.segments if writer is not None else 0
+    return _SmallPart(
+        acc.finish(), map_msgs, tag_msgs, report.warnings, report.messages_read, report.truncated, channels, failed, segments
+    )
 
 
 def _read_into(
@@ -495,7 +501,7 @@ def iter_prediction_batches(
     spooled = contents.spool.path_for(time_range) if contents.spool is not None else None
     if spooled is not None:
         report.reader = "spool of the first pass"
-        messages = _spooled_messages(spooled, contents.spool, set(pred), report)
+        messages = _spooled_messages(*spooled, contents.spool, set(pred), report)
     else:
         messages = iter_messages(contents.path, list(pred), report, log_time_order=False, time_range=None if whole else time_range)
     for schema, ch, msg in messages:
@@ -524,9 +530,10 @@ def iter_prediction_batches(
             yield pred[bk[0]], flush(bk)
 
 
-def _spooled_messages(path: Path, spool: Spool, topics: set[str], report: ReadReport) -> Iterator[tuple]:
-    """(schema, channel, message) of ``topics`` from a spool file, as :func:`iter_messages` yields them."""
-    for channel_id, msg in read_spool(path):
+def _spooled_messages(path: Path, segments: int, spool: Spool, topics: set[str], report: ReadReport) -> Iterator[tuple]:
+    """(schema, channel, message) of ``topics`` from a spool, as :func:`iter_messages` yields them. The spool
+    is read once: each segment is deleted when it has been read (see :mod:`replay.io.spool`)."""
+    for channel_id, msg in read_spool(path, segments, consume=True):
         schema, ch = spool.channels[channel_id]
         if ch.topic in topics:
             report.messages_read += 1
