@@ -309,7 +309,7 @@ def _beyond(x, y, cap, k, reach):  # noqa: ANN001, ANN202
 @_jit
 def _project_in_window(  # noqa: PLR0913
     ax, ay, ux, uy, clip_lo, clip_hi, s_start, cap_near, cap_far, by_value, g_lo, g_hi, first, stop, route_len,
-    band, route, qx, qy, w_lo, w_hi, hint, out_s, out_d,
+    band, route, q, w_lo, w_hi, hint, out,
 ):  # noqa: ANN001
     """For each point p, (s, d) on the nearest segment of its window, searched outwards from its hint's segment.
 
@@ -330,18 +330,18 @@ def _project_in_window(  # noqa: PLR0913
     all points without ``by_value``, get the window's first and last segment by those searches. Points that are
     not finite or whose route has no segment get NaN.
     """
-    n = qx.shape[0]
+    n = q.shape[0]
     n_routes = first.shape[0]
     margin = band / 8
     prev_r = -1
     prev_j = 0
     for p in range(n):
-        x = qx[p]
-        y = qy[p]
+        x = q[p, 0]
+        y = q[p, 1]
         r = route[p]
         if not (np.isfinite(x) and np.isfinite(y)) or r < 0 or r >= n_routes or stop[r] <= first[r]:
-            out_s[p] = np.nan
-            out_d[p] = np.nan
+            out[p, 0] = np.nan
+            out[p, 1] = np.nan
             continue
         f = first[r]
         last = stop[r] - 1
@@ -446,8 +446,8 @@ def _project_in_window(  # noqa: PLR0913
         cr = ux[k] * wy - uy[k] * wx
         e = t - tc
         d2 = cr * cr + e * e
-        out_s[p] = s_start[k] + tc
-        out_d[p] = np.copysign(np.sqrt(d2), cr) if tc != t else cr
+        out[p, 0] = s_start[k] + tc
+        out[p, 1] = np.copysign(np.sqrt(d2), cr) if tc != t else cr
 
 
 def project_in_window(
@@ -496,10 +496,48 @@ def project_in_window(
         (P,) s and (P,) d: the route s of the foot and the signed distance (left positive; at a vertex foot the
         signed distance to the vertex) on the nearest segment (float64 squared distance; lowest index on ties).
     """
-    n = qx.shape[0]
-    out_s = np.empty(n, dtype=np.float64)
-    out_d = np.empty(n, dtype=np.float64)
+    q = np.stack([np.asarray(qx, np.float64), np.asarray(qy, np.float64)], axis=1)
+    out = project_points_in_window(
+        ax, ay, ux, uy, clip_lo, clip_hi, s_start, g_lo, g_hi, first, stop, route_len, band, route, q, w_lo, w_hi,
+        hint, runs,
+    )
+    return out[:, 0].copy(), out[:, 1].copy()
+
+
+def project_points_in_window(
+    ax: NDArrayFloat,
+    ay: NDArrayFloat,
+    ux: NDArrayFloat,
+    uy: NDArrayFloat,
+    clip_lo: NDArrayFloat,
+    clip_hi: NDArrayFloat,
+    s_start: NDArrayFloat,
+    g_lo: NDArrayFloat,
+    g_hi: NDArrayFloat,
+    first: NDArrayInt,
+    stop: NDArrayInt,
+    route_len: NDArrayFloat,
+    band: float,
+    route: NDArrayInt,
+    q: NDArrayFloat,
+    w_lo: NDArrayFloat,
+    w_hi: NDArrayFloat,
+    hint: NDArrayFloat,
+    runs: tuple[NDArrayFloat, NDArrayFloat, bool] | None = None,
+    out: NDArrayFloat | None = None,
+) -> NDArrayFloat:
+    """:func:`project_in_window` on (P, 2) points, into ``out`` (P, 2) (s, d) if given: the projection reads
+    the points and writes the results in place, with no per-coordinate copy.
+
+    Returns:
+        ``out`` (a new (P, 2) float64 array if None).
+    """
     f64 = np.float64
+    q = np.ascontiguousarray(q, f64)
+    if out is None:
+        out = np.empty((q.shape[0], 2), dtype=f64)
+    elif out.shape != (q.shape[0], 2) or out.dtype != f64 or not out.flags.c_contiguous or not out.flags.writeable:
+        raise ValueError(f"out: expected a writable C-contiguous float64 array of shape ({q.shape[0]}, 2)")
     if runs is None:
         # The segment lengths are the finite upper clip bounds; a route's last segment is a ray, evaluated on its
         # own, so its length in a capsule does not matter.
@@ -509,11 +547,10 @@ def project_in_window(
     _project_in_window(
         ax, ay, ux, uy, clip_lo, clip_hi, s_start, cap_near, cap_far, bool(by_value), g_lo, g_hi,
         np.ascontiguousarray(first, np.int64), np.ascontiguousarray(stop, np.int64), np.ascontiguousarray(route_len, f64),
-        float(band), np.ascontiguousarray(route, np.int64),
-        np.ascontiguousarray(qx, f64), np.ascontiguousarray(qy, f64), np.ascontiguousarray(w_lo, f64),
-        np.ascontiguousarray(w_hi, f64), np.ascontiguousarray(hint, f64), out_s, out_d,
+        float(band), np.ascontiguousarray(route, np.int64), q, np.ascontiguousarray(w_lo, f64),
+        np.ascontiguousarray(w_hi, f64), np.ascontiguousarray(hint, f64), out,
     )
-    return out_s, out_d
+    return out
 
 
 def segment_runs(
@@ -1125,7 +1162,7 @@ def warm() -> list[str]:
     interpolate_tracks(ro(i), ro(np.array([0, 1])), np.zeros((1, 2)), i, i, 1)  # tracks from the spilled rows
     segment_runs(z, z, z + 1, z, z + 1, z, z)
     for hint in (z[:1], ro(z[:1])):  # the paths' hints come read-only (broadcast), the start points' not
-        project_in_window(*[z] * 12, i, one, z[:1], 8.0, i, z[:1], z[:1], z[:1], z[:1], hint)
+        project_points_in_window(*[z] * 9, i, one, z[:1], 8.0, i, np.zeros((1, 2)), z[:1], z[:1], hint)
     nearest_on_polyline(z, z, z + 1, z, z + 1, z, z)
     path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros(1), 1.0, 1.0)
     path_arc_windows(np.zeros((1, 2, 2)), np.zeros((1, 2)))

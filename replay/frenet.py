@@ -478,23 +478,22 @@ def _project_compiled(
     if runs is None:
         runs = seg.cache["runs"] = _kernels.segment_runs(seg.ax, seg.ay, seg.ux, seg.uy, seg.length, seg.g_lo, seg.g_hi)
     hint = np.full(p, np.nan) if hint is None else hint
-    qx, qy = pts[:, 0], pts[:, 1]
+    pts = np.ascontiguousarray(pts, np.float64)
+    out = np.empty((p, 2))
 
-    def run(a: int, b: int) -> tuple[NDArrayFloat, NDArrayFloat]:
-        return _kernels.project_in_window(
-            seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, None, None,
-            seg.g_start, seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band,
-            route[a:b], qx[a:b], qy[a:b], lo[a:b], hi[a:b], hint[a:b], runs,
+    def run(a: int, b: int) -> None:  # rows a:b of the points, into the same rows of out
+        _kernels.project_points_in_window(
+            seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, seg.g_lo, seg.g_hi, seg.first,
+            seg.stop, seg.route_len, seg.band, route[a:b], pts[a:b], lo[a:b], hi[a:b], hint[a:b], runs, out[a:b],
         )
 
-    out = np.empty((p, 2))
     # The kernel releases the GIL: large batches run as _THREADS slices (the result does not depend on it).
     n = _THREADS if p >= _COMPILED_MIN_POINTS_PER_THREAD * _THREADS else 1
     cuts = [p * i // n for i in range(n + 1)]
-    parts = list(_pool().map(lambda i: run(cuts[i], cuts[i + 1]), range(n))) if n > 1 else [run(0, p)]
-    for i, (s, d) in enumerate(parts):
-        out[cuts[i] : cuts[i + 1], 0] = s
-        out[cuts[i] : cuts[i + 1], 1] = d
+    if n > 1:
+        list(_pool().map(lambda i: run(cuts[i], cuts[i + 1]), range(n)))
+    else:
+        run(0, p)
     return out
 
 

@@ -413,3 +413,30 @@ def test_run_capsules_hold_their_segments_and_are_thin_on_straight_runs() -> Non
     np.testing.assert_array_equal(cap[0, :5], [0.0, 0.0, 1.0, 0.0, 4.0])
     np.testing.assert_array_equal(cap[17, :5], [17.0, 0.0, 1.0, 0.0, 2.0])  # cut at the table's end
     assert (cap[:, 5] < 1e-7).all()
+
+
+@needs_numba
+def test_points_projection_writes_in_place_what_the_coordinate_form_returns() -> None:
+    """project_points_in_window on (P, 2) points into rows of a given array: the same (s, d) as
+    project_in_window, row slices of one output array included; a wrong output array is refused."""
+    routes = [_wavy_route(), _wavy_route() + np.array([0.0, 3.5])]
+    seg = frenet._Segments.from_routes(routes)
+    rng = np.random.default_rng(2)
+    p = 500
+    pts = np.concatenate([routes[0][rng.integers(0, len(routes[0]), p)] + rng.normal(0, 2, (p, 2))])
+    route = rng.integers(0, 2, p).astype(np.int64)
+    hint = rng.uniform(0, 50, p)
+    lo, hi = hint - 10, hint + 10
+    s, d = _kernels.project_in_window(seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, None, None,
+                                      seg.g_start, seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band,
+                                      route, pts[:, 0], pts[:, 1], lo, hi, hint)
+    out = np.full((p, 2), 7.0)
+    args = (seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, seg.g_lo, seg.g_hi, seg.first,
+            seg.stop, seg.route_len, seg.band)
+    for a, b in ((0, 200), (200, p)):
+        got = _kernels.project_points_in_window(*args, route[a:b], pts[a:b], lo[a:b], hi[a:b], hint[a:b], out=out[a:b])
+        assert np.shares_memory(got, out)
+    _bitwise(np.stack([s, d], axis=1), out, name="in place")
+    assert np.isfinite(out).all()
+    with pytest.raises(ValueError, match=r"out: expected a writable C-contiguous float64 array of shape \(500, 2\)"):
+        _kernels.project_points_in_window(*args, route, pts, lo, hi, hint, out=np.empty((p, 2), np.float32))
