@@ -2010,7 +2010,7 @@ class RouteSet:
             route); NaN if the start position is unknown.
         path_xy_m: (B, max(T+1, 2), 2) per-instance path routes (the start point, then the guide or observed path,
             NaN points dropped and the rest NaN-padded; a stationary agent gets a 1 m segment along its
-            heading). Used where ``route_of_instance == -1``.
+            heading). Used where ``route_of_instance == -1``; :func:`select_routes` leaves the other rows NaN.
     """
 
     routes: tuple[Route, ...]
@@ -2677,11 +2677,10 @@ def select_routes(
         raise ValueError(f"start_xy_m: expected shape (B, 2), got {start.shape}")
     if guide.ndim != 3 or guide.shape[0] != b or guide.shape[2] != 2:
         raise ValueError(f"guide_xy_m: expected shape ({b}, T, 2), got {guide.shape}")
-    path = path_routes(start, guide, heading)
     path_s = np.where(np.isfinite(start).all(axis=1), 0.0, np.nan)
     none = np.full(b, -1, dtype=np.int64)
     if lane_map is None or lane_map.num_lanes == 0 or b == 0:
-        return RouteSet((), none, none.copy(), path_s, path)
+        return RouteSet((), none, none.copy(), path_s, path_routes(start, guide, heading))
 
     geo = _map_geometry(lane_map)
     start_lane, foot_s = _match_start_lanes(geo, start, heading, guide, max_heading_diff_rad, max_lane_distance_m)
@@ -2733,6 +2732,11 @@ def select_routes(
         route_of[rows] = new_id[inverse]
         has = route_of[rows] >= 0
         start_s[rows[has]] = foot_s[rows[has]] - cut[inverse[has]]
+    # Path routes only where they are used (no lane route): the other rows stay NaN.
+    own = np.flatnonzero(route_of < 0)
+    own_path = path_routes(start[own], guide[own], heading[own])
+    path = np.full((b, *own_path.shape[1:]), np.nan)
+    path[own] = own_path
     return RouteSet(tuple(routes), route_of, start_lane, start_s, path)
 
 
