@@ -353,6 +353,34 @@ def test_filters_bound_the_recording(drive: Path, result: RunResult, recording: 
     assert small["bytes"] < full["bytes"] / 4
 
 
+def test_track_boxes_sent_in_pieces_are_the_same_recording(
+    drive: Path, result: RunResult, recording: tuple[Path, dict], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The track boxes go out TRACK_TIMES_PER_SEND selected times at a time (bounded memory): with 7 at a
+    time (pieces that cut a drive's times anywhere, some of them without a box) the recording holds the
+    same data as with the default and the same box count: `rerun rrd compare --unordered` after `rerun rrd
+    optimize` (which compacts both into the same chunks), which tells a recording with other boxes apart."""
+    from replay.export import rerun_rrd
+
+    path, full = recording
+    other = tmp_path / "other.rrd"
+    write_rrd(drive, result, other, RrdConfig(track_stride=2))
+    monkeypatch.setattr(rerun_rrd, "TRACK_TIMES_PER_SEND", 7)
+    pieces = write_rrd(drive, result, tmp_path / "pieces.rrd", RrdConfig())
+    assert pieces["boxes"] == full["boxes"] > 0 and pieces["track_times_logged"] == full["track_times_logged"] > 7
+
+    def optimized(p: Path) -> str:
+        out = tmp_path / f"{p.stem}.optimized.rrd"
+        proc = _rerun("rrd", "optimize", str(p), "-o", str(out))
+        assert proc.returncode == 0, proc.stderr.decode(errors="replace")[-2000:]
+        return str(out)
+
+    a, b, c = optimized(path), optimized(tmp_path / "pieces.rrd"), optimized(other)
+    same = _rerun("rrd", "compare", "--unordered", a, b)
+    assert same.returncode == 0, same.stderr.decode(errors="replace")[-2000:]
+    assert _rerun("rrd", "compare", "--unordered", a, c).returncode != 0  # the comparison can fail
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Screenshot
 # ----------------------------------------------------------------------------------------------------------

@@ -96,6 +96,8 @@ from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 __all__ = ["APPLICATION_ID", "HORIZON_TIMELINE", "MCAP_TIMELINE", "PredictionTime", "RrdConfig", "recording_id", "write_rrd"]
 
 APPLICATION_ID = "uqreplay"
+TRACK_TIMES_PER_SEND = 2048
+"""Selected track times whose boxes go to the recording in one ``send_columns`` (memory: one such set)."""
 MCAP_TIMELINE = "mcap_time"  # never "log_time": rr.log overwrites that name with wall-clock time
 HORIZON_TIMELINE = "horizon"
 
@@ -434,16 +436,22 @@ def _log_tracks(stream: rr.RecordingStream, tracks: Tracks, cfg: RrdConfig) -> d
         rows = np.flatnonzero(rows_mask)
         rows = rows[np.lexsort((tracks.agent_index[rows], tracks.t_ns[rows]))]
         per_time = np.bincount(pos[rows], minlength=times.size)
-        a = tracks.agent_index[rows]
-        colors = _rgba(EGO, rows.size) if ego else category_color[a]
-        cols = rr.Boxes2D.columns(
-            centers=_view_xy(tracks.xy_m[rows], cfg.y_up),
-            half_sizes=_aabb_half_sizes(size[a], tracks.heading_rad[rows]).astype(np.float32),
-            labels=_short_labels(tracks.agent_ids)[a],
-            colors=colors,
-        )
-        # Every selected time gets a row, empty where no box: a box must not linger after its agent left.
-        stream.send_columns(path, indexes=[_time_column(times)], columns=cols.partition(per_time))
+        ends = np.cumsum(per_time)  # the rows of selected time i are rows[ends[i] - per_time[i]:ends[i]]
+        labels = _short_labels(tracks.agent_ids)
+        # Sent TRACK_TIMES_PER_SEND selected times at a time: the columns of a long drive's boxes (labels
+        # included) are never built all at once.
+        for c0 in range(0, times.size, TRACK_TIMES_PER_SEND):
+            c1 = min(c0 + TRACK_TIMES_PER_SEND, times.size)
+            part = rows[ends[c0] - per_time[c0] : ends[c1 - 1]]
+            a = tracks.agent_index[part]
+            cols = rr.Boxes2D.columns(
+                centers=_view_xy(tracks.xy_m[part], cfg.y_up),
+                half_sizes=_aabb_half_sizes(size[a], tracks.heading_rad[part]).astype(np.float32),
+                labels=labels[a],
+                colors=_rgba(EGO, part.size) if ego else category_color[a],
+            )
+            # Every selected time gets a row, empty where no box: a box must not linger after its agent left.
+            stream.send_columns(path, indexes=[_time_column(times[c0:c1])], columns=cols.partition(per_time[c0:c1]))
         _static_style(stream, path, rr.Boxes2D.from_fields(radii=[R_BOX], draw_order=[Z_AGENT]))
         stats["boxes"] += int(rows.size)
     return stats
