@@ -18,6 +18,7 @@ from replay.config import ReadConfig, to_jsonable
 from replay.conformal import CalibrationFile, load_calibration, save_calibration
 from replay.evaluation import CalibrationConfig
 from replay.io.mcap_source import ReadReport
+from replay.memory import release_free_memory
 from replay.export.frames import display_alpha
 from replay.parallel import default_workers
 from replay.pipeline import RunResult, run
@@ -99,6 +100,7 @@ def main_job(opts: MainJobOptions) -> RunResult:
             for w in report.warnings:
                 if w not in result.alignment.warnings:
                     click.echo(f"uqreplay: warning: {w}", err=True)
+            release_free_memory()  # the merge's buffers, before the recording builds its own
         if opts.write_rrd:
             from replay.export.rerun_rrd import RrdConfig, write_rrd
 

@@ -25,6 +25,7 @@ from replay.io.aligned_store import AlignedWriter, StoreMeta, assemble_parts, st
 from replay.io.log import LogContents, iter_prediction_batches, plan_time_shards, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
 from replay.io.prefetch import prefetched
+from replay.memory import release_free_memory
 from replay.model import (
     SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, ScenarioClass, ScenarioTags, Tracks,
 )
@@ -473,6 +474,7 @@ def run(
 
     families = DEFAULT_FAMILIES if families is None else families
     alignment = run_alignment(path, read_cfg, work_dir=work_dir, progress=progress)
+    release_free_memory()  # the pass's batches are freed; the heap would keep their pages (replay.memory)
     if on_aligned is not None:
         on_aligned(alignment)
     evaluations = {}
@@ -485,6 +487,7 @@ def run(
             provenance={"split_unit": "agent", "logs": [path.name]},
         )
         del inst  # one predictor's instances in memory at a time, not two while the next one loads
+        release_free_memory()
     return RunResult(alignment, evaluations, cal_cfg, risk_cfg)
 
 

@@ -1,0 +1,35 @@
+"""Giving the C heap's free pages back between stages (replay.memory)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+_FRAGMENTED = """
+import os, numpy as np
+from replay.memory import release_free_memory
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+big = np.ones(16 << 20, np.uint8); del big  # glibc now serves blocks below 16 MB from the heap
+blocks, pins = [], []
+for i in range(200):
+    blocks.append(np.ones(1 << 20, np.uint8))
+    pins.append(np.ones(1 << 10, np.uint8))  # a small block after each: the heap cannot shrink from its top
+del blocks
+before = rss()
+ok = release_free_memory()
+print(ok, before, rss())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="malloc_trim is glibc's (Linux)")
+def test_freed_heap_blocks_go_back_to_the_os() -> None:
+    """In a fresh process: 200 MB of freed 1 MB arrays, each followed by a small live one, stay resident
+    until release_free_memory, which gives them back (the pattern the pass's batches leave behind)."""
+    out = subprocess.run([sys.executable, "-c", _FRAGMENTED], capture_output=True, text=True, check=True)
+    ok, before, after = out.stdout.split()
+    assert ok == "True"
+    assert float(before) - float(after) > 150, (before, after)
