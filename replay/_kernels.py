@@ -450,60 +450,6 @@ def _project_in_window(  # noqa: PLR0913
         out[p, 1] = np.copysign(np.sqrt(d2), cr) if tc != t else cr
 
 
-def project_in_window(
-    ax: NDArrayFloat,
-    ay: NDArrayFloat,
-    ux: NDArrayFloat,
-    uy: NDArrayFloat,
-    clip_lo: NDArrayFloat,
-    clip_hi: NDArrayFloat,
-    s_start: NDArrayFloat,
-    s_begin: NDArrayFloat | None,
-    s_end: NDArrayFloat | None,
-    g_start: NDArrayFloat,
-    g_lo: NDArrayFloat,
-    g_hi: NDArrayFloat,
-    first: NDArrayInt,
-    stop: NDArrayInt,
-    route_len: NDArrayFloat,
-    band: float,
-    route: NDArrayInt,
-    qx: NDArrayFloat,
-    qy: NDArrayFloat,
-    w_lo: NDArrayFloat,
-    w_hi: NDArrayFloat,
-    hint: NDArrayFloat,
-    runs: tuple[NDArrayFloat, NDArrayFloat, bool] | None = None,
-) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """Frenet (s, d) of each point on the nearest segment of its window, searched from the hint (compiled).
-
-    Args:
-        ax, ay, ux, uy, clip_lo, clip_hi: (S,) segment starts, unit tangents and along-segment clip bounds
-            (-inf / +inf on the extrapolated ends of a route).
-        s_start: (S,) route s at each segment's start vertex (continuous along each route).
-        s_begin, s_end: unused (the search prunes by :func:`run_capsules`); kept for callers of the old signature.
-        g_start, g_lo, g_hi: (S,) the global s axis of ``frenet._Segments`` (window candidates).
-        first, stop: (R,) each route's segments are ``first[r]:stop[r]``.
-        route_len: (R,) route lengths.
-        band: width of a route's band on the global axis.
-        route: (P,) route of each point.
-        qx, qy: (P,) points (non-finite: NaN out).
-        w_lo, w_hi: (P,) window in route s (NaN: unbounded).
-        hint: (P,) where to start the search (NaN: at the window's first segment); it does not change the result.
-        runs: :func:`segment_runs` of the table (computed here if None; callers cache it per table).
-
-    Returns:
-        (P,) s and (P,) d: the route s of the foot and the signed distance (left positive; at a vertex foot the
-        signed distance to the vertex) on the nearest segment (float64 squared distance; lowest index on ties).
-    """
-    q = np.stack([np.asarray(qx, np.float64), np.asarray(qy, np.float64)], axis=1)
-    out = project_points_in_window(
-        ax, ay, ux, uy, clip_lo, clip_hi, s_start, g_lo, g_hi, first, stop, route_len, band, route, q, w_lo, w_hi,
-        hint, runs,
-    )
-    return out[:, 0].copy(), out[:, 1].copy()
-
-
 def project_points_in_window(
     ax: NDArrayFloat,
     ay: NDArrayFloat,
@@ -526,11 +472,27 @@ def project_points_in_window(
     runs: tuple[NDArrayFloat, NDArrayFloat, bool] | None = None,
     out: NDArrayFloat | None = None,
 ) -> NDArrayFloat:
-    """:func:`project_in_window` on (P, 2) points, into ``out`` (P, 2) (s, d) if given: the projection reads
-    the points and writes the results in place, with no per-coordinate copy.
+    """Frenet (s, d) of each point on the nearest segment of its window, searched from the hint (compiled).
+
+    Args:
+        ax, ay, ux, uy, clip_lo, clip_hi: (S,) segment starts, unit tangents and along-segment clip bounds
+            (-inf / +inf on the extrapolated ends of a route).
+        s_start: (S,) route s at each segment's start vertex (continuous along each route).
+        g_lo, g_hi: (S,) the global s axis of ``frenet._Segments`` (window candidates).
+        first, stop: (R,) each route's segments are ``first[r]:stop[r]``.
+        route_len: (R,) route lengths.
+        band: width of a route's band on the global axis.
+        route: (P,) route of each point.
+        q: (P, 2) points (non-finite: NaN out).
+        w_lo, w_hi: (P,) window in route s (NaN: unbounded).
+        hint: (P,) where to start the search (NaN: at the window's first segment); it does not change the result.
+        runs: :func:`segment_runs` of the table (computed here if None; callers cache it per table).
+        out: (P, 2) writable C-contiguous float64 array for the results (a row slice of a larger one, say), or
+            None for a new one: the kernel reads the points and writes in place, no per-coordinate copy.
 
     Returns:
-        ``out`` (a new (P, 2) float64 array if None).
+        ``out``: (P, 2) s and d, the route s of the foot and the signed distance (left positive; at a vertex foot
+        the signed distance to the vertex) on the nearest segment (float64 squared distance; lowest index on ties).
     """
     f64 = np.float64
     q = np.ascontiguousarray(q, f64)
@@ -562,7 +524,7 @@ def segment_runs(
     g_lo: NDArrayFloat,
     g_hi: NDArrayFloat,
 ) -> tuple[NDArrayFloat, NDArrayFloat, bool]:
-    """What :func:`project_in_window` needs of a segment table beyond the table itself (compute once per table).
+    """What :func:`project_points_in_window` needs of a segment table beyond the table itself (compute once per table).
 
     Args:
         ax, ay, ux, uy, length: (S,) segment starts, unit tangents and lengths.

@@ -464,7 +464,7 @@ def _project_compiled(
     hi: NDArrayFloat,
     hint: NDArrayFloat | None,
 ) -> NDArrayFloat:
-    """:func:`_project_brute` by the compiled kernel (:func:`replay._kernels.project_in_window`): the same
+    """:func:`_project_brute` by the compiled kernel (:func:`replay._kernels.project_points_in_window`): the same
     windows, the same float64 nearest segment (lowest index on exact ties) and the same (s, d) arithmetic.
 
     The search starts at the hint's segment (the window's first without a hint) and skips runs of segments whose

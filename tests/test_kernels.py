@@ -211,16 +211,14 @@ def test_compiled_exact_ties_rays_and_search_by_index(offset: tuple) -> None:
             *((h - w, h + w, h) for w in (1.0, 7.0) for h in [rng.uniform(-5, length + 5, n)]),
         ):
             want = frenet._project_brute(seg, route, grid, lo, hi)
-            args = (seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, None, None, seg.g_start,
-                    seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band, route, grid[:, 0], grid[:, 1],
-                    lo, hi, hint)
+            args = (seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, seg.g_lo, seg.g_hi,
+                    seg.first, seg.stop, seg.route_len, seg.band, route, grid, lo, hi, hint)
             runs = _kernels.segment_runs(seg.ax, seg.ay, seg.ux, seg.uy, seg.length, seg.g_lo, seg.g_hi)
             assert runs[2]  # this table's global axis is monotone: membership by value
             for by_value in (True, False):
-                s, d = _kernels.project_in_window(*args, runs=(*runs[:2], by_value))
-                _bitwise(want, np.stack([s, d], axis=1), name=f"route {r}, by_value {by_value}")
-            s, d = _kernels.project_in_window(*args)  # capsules computed by the wrapper
-            _bitwise(want, np.stack([s, d], axis=1), name=f"route {r}, default runs")
+                got = _kernels.project_points_in_window(*args, runs=(*runs[:2], by_value))
+                _bitwise(want, got, name=f"route {r}, by_value {by_value}")
+            _bitwise(want, _kernels.project_points_in_window(*args), name=f"route {r}, default runs")  # capsules made here
 
 
 @needs_numba
@@ -416,9 +414,9 @@ def test_run_capsules_hold_their_segments_and_are_thin_on_straight_runs() -> Non
 
 
 @needs_numba
-def test_points_projection_writes_in_place_what_the_coordinate_form_returns() -> None:
-    """project_points_in_window on (P, 2) points into rows of a given array: the same (s, d) as
-    project_in_window, row slices of one output array included; a wrong output array is refused."""
+def test_points_projection_writes_in_place_what_a_whole_call_returns() -> None:
+    """project_points_in_window into row slices of one given array: the same (s, d) as one call on all the
+    points into a new array; a wrong output array is refused."""
     routes = [_wavy_route(), _wavy_route() + np.array([0.0, 3.5])]
     seg = frenet._Segments.from_routes(routes)
     rng = np.random.default_rng(2)
@@ -427,16 +425,15 @@ def test_points_projection_writes_in_place_what_the_coordinate_form_returns() ->
     route = rng.integers(0, 2, p).astype(np.int64)
     hint = rng.uniform(0, 50, p)
     lo, hi = hint - 10, hint + 10
-    s, d = _kernels.project_in_window(seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, None, None,
-                                      seg.g_start, seg.g_lo, seg.g_hi, seg.first, seg.stop, seg.route_len, seg.band,
-                                      route, pts[:, 0], pts[:, 1], lo, hi, hint)
-    out = np.full((p, 2), 7.0)
     args = (seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, seg.g_lo, seg.g_hi, seg.first,
             seg.stop, seg.route_len, seg.band)
+    whole = _kernels.project_points_in_window(*args, route, pts, lo, hi, hint)
+    _bitwise(frenet._project_brute(seg, route, pts, lo, hi), whole, name="against the brute force")
+    out = np.full((p, 2), 7.0)
     for a, b in ((0, 200), (200, p)):
         got = _kernels.project_points_in_window(*args, route[a:b], pts[a:b], lo[a:b], hi[a:b], hint[a:b], out=out[a:b])
         assert np.shares_memory(got, out)
-    _bitwise(np.stack([s, d], axis=1), out, name="in place")
+    _bitwise(whole, out, name="in place")
     assert np.isfinite(out).all()
     with pytest.raises(ValueError, match=r"out: expected a writable C-contiguous float64 array of shape \(500, 2\)"):
         _kernels.project_points_in_window(*args, route, pts, lo, hi, hint, out=np.empty((p, 2), np.float32))

@@ -162,7 +162,7 @@ def read_log(
     spool_paths = [spool_dir / f"predictions{i:03d}.spool" for i in range(len(ranges))] if spool_topics else []
     spool_channels: dict[int, tuple] = {}
     spool_failed = False
-    spool_segments = [0] * len(spool_paths)
+    spool_segments: list[int] = []  # per range, as each writer left it
     if len(ranges) > 1:
         # Consecutive stretches of the log on worker processes: each spills its tracks to a file of its own,
         # adopted here. (Autoware tracks are held in memory: read in one process.)

@@ -23,10 +23,10 @@ from typing import BinaryIO
 
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError, UnsupportedCompressionError
+from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import CRCValidationError
+from mcap.stream_reader import get_chunk_data_stream
 from mcap.summary import Summary
 
 from replay.errors import InputError, LogFormatError
@@ -103,26 +103,10 @@ _OP_MESSAGE = 0x05
 
 
 def _chunk_records(f: BinaryIO, offset: int) -> bytes:
-    """The decompressed records of the chunk at ``offset``, its CRC checked (``mcap``'s get_chunk_data_stream)."""
+    """The decompressed records of the chunk at ``offset``, its CRC checked (by ``mcap``'s own code)."""
     f.seek(offset + 1 + 8)
-    chunk = Chunk.read(ReadDataStream(f))
-    if chunk.compression == "zstd":
-        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
-        try:
-            import lz4.frame  # noqa: PLC0415
-        except ImportError:
-            raise UnsupportedCompressionError("lz4") from None
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
-    else:
-        raise UnsupportedCompressionError(chunk.compression)
-    if chunk.uncompressed_crc != 0:
-        crc = zlib.crc32(data)
-        if crc != chunk.uncompressed_crc:
-            raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
-    return data
+    stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(f)), validate_crc=True)
+    return stream.read(size)
 
 
 def _indexed_messages(
