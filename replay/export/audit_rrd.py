@@ -26,7 +26,7 @@ import rerun.blueprint as rrb
 from replay.evaluation import ALL_LABELS, Evaluation
 from replay.export.audit_md import render_markdown
 from replay.export.frames import display_alpha
-from replay.export.rerun_blueprint import entity
+from replay.export.rerun_blueprint import entity, time_panel
 from replay.export.rerun_rrd import (
     APPLICATION_ID,
     MCAP_TIMELINE,
@@ -84,7 +84,7 @@ def audit_blueprint(labels: tuple[str, str], bounds_m: tuple[float, float, float
             rrb.Horizontal(rrb.Vertical(coverage, widths), rrb.Tabs(*tabs, table, name="Horizon analysis and verdicts")),
             row_shares=[3.0, 2.0],
         ),
-        rrb.TimePanel(timeline=MCAP_TIMELINE, play_state="paused", state="collapsed"),
+        time_panel(MCAP_TIMELINE),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )

@@ -19,6 +19,7 @@ tabs plot against the ``horizon`` timeline: they fill in when that timeline is s
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 
 import rerun as rr
@@ -28,6 +29,13 @@ __all__ = ["Bounds2D", "build_blueprint", "entity"]
 
 Bounds2D = tuple[float, float, float, float]  # x_min, x_max, y_min, y_max, metres in the map frame
 
+
+
+def time_panel(timeline: str) -> rrb.TimePanel:
+    """The collapsed time panel on ``timeline``, paused where the SDK still has a play state (rerun-sdk 0.47
+    removed ``play_state`` from the blueprint's time panel; the viewer then decides)."""
+    kw = {"play_state": "paused"} if "play_state" in inspect.signature(rrb.TimePanel.__init__).parameters else {}
+    return rrb.TimePanel(timeline=timeline, state="collapsed", **kw)
 
 def entity(*parts: str) -> str:
     """An absolute entity path from unescaped parts (predictor keys hold ``@``, which must be escaped).
@@ -115,7 +123,7 @@ def build_blueprint(
     )
     return rrb.Blueprint(
         rrb.Horizontal(bev, right, column_shares=[3.0, 2.0]),
-        rrb.TimePanel(timeline=mcap_timeline, play_state="paused", state="collapsed"),
+        time_panel(mcap_timeline),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )
