@@ -132,6 +132,82 @@ def test_tracks_accumulator_blocks_precision_and_order(monkeypatch: pytest.Monke
     assert np.isnan(tr.heading_rad[7]) and tr.is_ego.tolist() == [True, False, False, False]
 
 
+def _track_variants() -> list[bytes]:
+    """Track messages in the writer's form and in the other forms the reader accepts, interleaved."""
+    import orjson
+
+    from replay.io import native
+    from replay.io.packed import pack
+
+    rng = np.random.default_rng(5)
+    out = []
+    for i in range(9):
+        ids = [f"a{j}" for j in range(i % 3 + 1)]
+        n = len(ids)
+        xy = rng.normal(0, 50, (n, 2)).astype(np.float32)
+        obj = orjson.loads(native.encode_tracks_frame(1_000 * i, ids, ["car"] * n, xy, rng.normal(size=n), rng.normal(size=(n, 2)), np.ones((n, 2)), None))
+        if i == 2:
+            obj["xy_m"] = pack(rng.normal(0, 50, (n, 2)), "float64")  # float64: the column is widened
+        elif i == 4:
+            data = obj["heading_rad"]["data"]
+            obj["heading_rad"]["data"] = data[:4] + "\n" + data[4:]  # not strict base64: binascii decodes it
+        elif i == 6:
+            del obj["velocity_m_per_s"]  # absent: NaN rows
+        elif i == 7:
+            obj["size_m"] = np.ones((n, 2)).tolist()  # nested lists
+        out.append(orjson.dumps(obj))
+    return out
+
+
+@pytest.mark.parametrize("stage", [1, 4, 256], ids=["each-message", "four-at-a-time", "all-at-once"])
+def test_tracks_accumulator_mixed_forms_match_the_fields(monkeypatch: pytest.MonkeyPatch, stage: int) -> None:
+    """Messages in the writer's form (kept as decoded bytes until the flush) and in every other accepted form
+    (float64, non-strict base64, an absent field, nested lists), staged together, build Tracks holding exactly
+    each message's fields as :func:`replay.io.packed.unpack` decodes them, row by row."""
+    import orjson
+
+    from replay.io import native
+    from replay.io.packed import unpack
+
+    monkeypatch.setattr(native.TracksAccumulator, "STAGE_MESSAGES", stage)
+    acc = native.TracksAccumulator()
+    want = {}  # (agent, t) -> (xy, heading, velocity, size), from the fields one by one
+    for data in _track_variants():
+        acc.add(native.RawMessage("/tracks", 0, data))
+        obj = orjson.loads(data)
+        n = len(obj["ids"])
+        f = {k: unpack(obj[k], k) if k in obj else np.full((n, 2), np.nan) for k in ("xy_m", "heading_rad", "velocity_m_per_s", "size_m")}
+        for j, a in enumerate(obj["ids"]):
+            want[(a, obj["stamp_ns"])] = (f["xy_m"][j], f["heading_rad"][j], f["velocity_m_per_s"][j], f["size_m"][j])
+    tr = acc.build()
+    assert tr.t_ns.size == len(want) == 18 and tr.xy_m.dtype == np.float64
+    for r in range(tr.t_ns.size):
+        xy, heading, velocity, size = want[(str(tr.agent_ids[tr.agent_index[r]]), int(tr.t_ns[r]))]
+        np.testing.assert_array_equal(tr.xy_m[r], xy)
+        np.testing.assert_array_equal(tr.heading_rad[r], heading)
+        np.testing.assert_array_equal(tr.velocity_m_per_s[r], velocity)
+    # size is per agent in Tracks: the last observation's (every variant logs ones, nested or packed)
+    np.testing.assert_array_equal(tr.size_m, np.ones((3, 2)))
+    assert np.isnan(tr.velocity_m_per_s[tr.t_ns == 6_000]).all() and not np.isnan(tr.heading_rad).any()
+
+
+def test_tracks_accumulator_fast_form_with_wrong_byte_count_names_the_field() -> None:
+    """A float32 packed array in the writer's layout whose bytes contradict its shape still gets unpack's
+    error, naming the topic, log time and field, and leaves the accumulator as it was."""
+    import orjson
+
+    from replay.errors import LogFormatError
+    from replay.io import native
+
+    acc = native.TracksAccumulator()
+    obj = orjson.loads(native.encode_tracks_frame(5, ["a", "b"], ["car"] * 2, np.zeros((2, 2)), np.zeros(2), np.zeros((2, 2)), np.ones((2, 2)), None))
+    obj["heading_rad"]["shape"] = [2]
+    obj["heading_rad"]["data"] = obj["heading_rad"]["data"][:4]  # 3 bytes for 2 floats
+    with pytest.raises(LogFormatError, match=r"topic /tracks at log time 7: field heading_rad: 3 bytes do not match shape \[2\]"):
+        acc.add(native.RawMessage("/tracks", 7, orjson.dumps(obj)))
+    assert acc.rows == 0 and acc.messages == 0
+
+
 def test_track_windows_are_the_whole_tracks_cut_to_the_window(monkeypatch: pytest.MonkeyPatch) -> None:
     """A window lists every agent at its index in the whole tracks, with exactly the rows observed in it."""
     acc, _ = _blocked_accumulator(monkeypatch, spill=True)

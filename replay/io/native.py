@@ -6,6 +6,7 @@ numpy. Decoders raise :class:`~replay.errors.LogFormatError` naming the topic, t
 
 from __future__ import annotations
 
+import binascii
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import orjson
+import pybase64
 
 from replay.errors import LogFormatError
 from replay.io.packed import PackedError, pack, unpack
@@ -165,13 +167,19 @@ class TracksAccumulator:
         n = len(ids)
         t = _stamp(obj, msg, self._use_log_time)
         # Decode and check every field before any row is kept: a bad message leaves the accumulator as it was.
-        xy = _array(obj, "xy_m", msg, (n, 2), keep_float32=True)
-        yaw = _array(obj, "heading_rad", msg, (n,), keep_float32=True) if "heading_rad" in obj else np.nan
-        v = _array(obj, "velocity_m_per_s", msg, (n, 2), keep_float32=True) if "velocity_m_per_s" in obj else np.nan
-        size = _array(obj, "size_m", msg, (n, 2), keep_float32=True) if "size_m" in obj else np.nan
-        for name, a in (("xy", xy), ("yaw", yaw), ("v", v), ("size", size)):
-            if isinstance(a, np.ndarray) and a.dtype == np.float64:
-                self._rows.widen(name, a)
+        # The writer's form (float32 packed arrays of the expected shape, every field present) is kept as the
+        # decoded bytes, turned into arrays once per flush; anything else goes through unpack().
+        fast = _float32_bytes(obj, n)
+        if fast is not None:
+            xy, yaw, v, size = fast
+        else:
+            xy = _array(obj, "xy_m", msg, (n, 2), keep_float32=True)
+            yaw = _array(obj, "heading_rad", msg, (n,), keep_float32=True) if "heading_rad" in obj else np.nan
+            v = _array(obj, "velocity_m_per_s", msg, (n, 2), keep_float32=True) if "velocity_m_per_s" in obj else np.nan
+            size = _array(obj, "size_m", msg, (n, 2), keep_float32=True) if "size_m" in obj else np.nan
+            for name, a in (("xy", xy), ("yaw", yaw), ("v", v), ("size", size)):
+                if isinstance(a, np.ndarray) and a.dtype == np.float64:
+                    self._rows.widen(name, a)
         cat = obj.get("category") or ["unknown"] * n
         if len(cat) != n:
             raise LogFormatError(f"{_where(msg)}: field 'category' has {len(cat)} entries for {n} ids")
@@ -194,12 +202,14 @@ class TracksAccumulator:
         r["t"][:] = np.repeat(np.array([m[1] for m in staged], dtype=np.int64), counts)
         for col, i in (("xy", 3), ("yaw", 4), ("v", 5), ("size", 6)):
             parts = [m[i] for m in staged]
-            if all(isinstance(a, np.ndarray) for a in parts):
-                r[col][:] = np.concatenate(parts)
+            if all(type(a) is bytes for a in parts):  # the usual case: one array from every message's bytes
+                r[col][:] = np.frombuffer(b"".join(parts), np.float32).reshape(r[col].shape)
+            elif all(isinstance(a, (np.ndarray, bytes)) for a in parts):
+                r[col][:] = np.concatenate([_f32_rows(a, r[col].shape[1:]) for a in parts])
             else:  # a field absent from some message: NaN rows there
                 at = 0
                 for n, a in zip(counts, parts):
-                    r[col][at : at + n] = a
+                    r[col][at : at + n] = _f32_rows(a, r[col].shape[1:])
                     at += n
         r["cat"][:] = np.concatenate([m[7] for m in staged])
         self._staged = []
@@ -281,6 +291,41 @@ class TracksAccumulator:
             acc.messages += part.messages
         acc._rows = RowBlocks.adopt([p.rows for p in parts], translate, time_column="t")
         return acc
+
+
+_TRACK_ARRAYS = (("xy_m", 2), ("heading_rad", 1), ("velocity_m_per_s", 2), ("size_m", 2))
+
+
+def _float32_bytes(obj: dict[str, Any], n: int) -> tuple[bytes, bytes, bytes, bytes] | None:
+    """The decoded bytes of a track message's four arrays when each is a strict-base64 float32 packed array
+    of the shape its ``n`` ids imply, as uqreplay writes them; else None (the caller then unpacks them, with
+    the checks and messages of :func:`replay.io.packed.unpack`)."""
+    out = []
+    for name, width in _TRACK_ARRAYS:
+        value = obj.get(name)
+        if type(value) is not dict or value.get("dtype") != "float32":
+            return None
+        shape = value.get("shape")
+        if shape != ([n, 2] if width == 2 else [n]):
+            return None
+        data = value.get("data")
+        if type(data) is not str:
+            return None
+        try:
+            raw = pybase64.b64decode(data, validate=True)
+        except (ValueError, binascii.Error):
+            return None
+        if len(raw) != 4 * n * width:
+            return None
+        out.append(raw)
+    return out[0], out[1], out[2], out[3]
+
+
+def _f32_rows(a: np.ndarray | bytes | float, row_shape: tuple[int, ...]) -> np.ndarray | float:
+    """A staged field as rows: decoded float32 bytes become an array of ``row_shape`` rows; others as given."""
+    if type(a) is bytes:
+        return np.frombuffer(a, np.float32).reshape((-1, *row_shape))
+    return a
 
 
 @dataclass(frozen=True)
