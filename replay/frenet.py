@@ -299,8 +299,9 @@ def _route_ok(seg: _Segments, route: NDArrayInt) -> NDArrayBool:
 
 
 def _finite_xy(xy: NDArrayFloat) -> NDArrayBool:
-    """(P,) True where both coordinates of (P, 2) points are finite (no reduction over the short axis)."""
-    return np.isfinite(xy[:, 0]) & np.isfinite(xy[:, 1])
+    """(...) True where both coordinates of (..., 2) points are finite (no reduction over the short axis, which
+    numpy does several times slower)."""
+    return np.isfinite(xy[..., 0]) & np.isfinite(xy[..., 1])
 
 
 def _segment_geometry(seg: _Segments, q: NDArrayFloat, j: NDArrayInt) -> tuple[NDArrayFloat, ...]:
@@ -469,7 +470,8 @@ def _project_compiled(
 
     The search starts at the hint's segment (the window's first without a hint) and skips runs of segments whose
     bounding capsule is farther than the best so far, so it evaluates a handful of segments per point and needs
-    no certificates. The capsules are computed once per segment table (cached with it).
+    no certificates. The capsules and the kernel's packed table are computed once per segment table (cached
+    with it).
     """
     p = pts.shape[0]
     if p == 0:
@@ -477,6 +479,11 @@ def _project_compiled(
     runs = seg.cache.get("runs")
     if runs is None:
         runs = seg.cache["runs"] = _kernels.segment_runs(seg.ax, seg.ay, seg.ux, seg.uy, seg.length, seg.g_lo, seg.g_hi)
+    packed = seg.cache.get("packed")
+    if packed is None:
+        packed = seg.cache["packed"] = _kernels.segment_table(
+            seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.g_lo, seg.g_hi, runs
+        )
     hint = np.full(p, np.nan) if hint is None else hint
     pts = np.ascontiguousarray(pts, np.float64)
     out = np.empty((p, 2))
@@ -485,6 +492,7 @@ def _project_compiled(
         _kernels.project_points_in_window(
             seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, seg.g_lo, seg.g_hi, seg.first,
             seg.stop, seg.route_len, seg.band, route[a:b], pts[a:b], lo[a:b], hi[a:b], hint[a:b], runs, out[a:b],
+            packed,
         )
 
     # The kernel releases the GIL: large batches run as _THREADS slices (the result does not depend on it).
@@ -2515,7 +2523,7 @@ def _choose_successor(
     n = successors.shape[0]
     # Only the points that count are measured (the same numbers land in the same places of the sum).
     nonempty = bool(np.all(geo.seg_off[successors + 1] > geo.seg_off[successors]))
-    use = (ahead_m >= 0.0) & np.isfinite(guide).all(axis=-1) & nonempty
+    use = (ahead_m >= 0.0) & _finite_xy(guide) & nonempty
     sel = np.flatnonzero(use.reshape(-1))
     dist = np.zeros((n, g * t))
     if _kernels.enabled():  # all branches in one compiled pass
@@ -2685,7 +2693,8 @@ def select_routes(
     geo = _map_geometry(lane_map)
     start_lane, foot_s = _match_start_lanes(geo, start, heading, guide, max_heading_diff_rad, max_lane_distance_m)
     arc = _arc_and_windows(guide, start, None)[0]
-    need = np.nan_to_num(np.nanmax(np.where(np.isfinite(guide).all(-1), arc, np.nan), axis=1, initial=0.0))
+    # The largest arc of a finite guide point (NaN arcs ignored), at least 0: nanmax's result, without its copy.
+    need = np.nan_to_num(np.max(np.where(_finite_xy(guide) & ~np.isnan(arc), arc, -np.inf), axis=1, initial=0.0))
     need = need + length_margin_m
 
     matched = start_lane >= 0
