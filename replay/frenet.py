@@ -1996,8 +1996,8 @@ class Route:
                 f"Route.lane_index / lane_s_start_m: expected equal shapes (L>=1,), got "
                 f"{self.lane_index.shape} and {self.lane_s_start_m.shape}"
             )
-        for f in dataclasses.fields(self):
-            getattr(self, f.name).flags.writeable = False
+        for a in (self.xy_m, self.s_m, self.lane_index, self.lane_s_start_m):
+            a.flags.writeable = False
 
     @property
     def length_m(self) -> float:
@@ -2575,26 +2575,40 @@ def _build_route(
     vs = geo.vertex_s[o0:o1]
     k = int(np.searchsorted(vs, cut_s, side="right"))
     k = min(max(k, 1), o1 - o0 - 1)
-    seg = full_xy[k] - full_xy[k - 1]
-    seg_len = float(np.hypot(*seg))
-    frac = 0.0 if seg_len <= _MIN_SEGMENT_M else (cut_s - vs[k - 1]) / seg_len
-    cut_pt = full_xy[k - 1] + np.clip(frac, 0.0, 1.0) * seg
+    # The cut point on segment k - 1 .. k, in Python floats: the same float64 operations as on (2,) arrays
+    # (np.hypot is the same function on scalars), at a fraction of the cost of a dozen tiny numpy calls.
+    (x0, y0), (x1, y1) = full_xy[k - 1].tolist(), full_xy[k].tolist()
+    sx, sy = x1 - x0, y1 - y0
+    seg_len = float(np.hypot(sx, sy))
+    frac = 0.0 if seg_len <= _MIN_SEGMENT_M else (cut_s - float(vs[k - 1])) / seg_len
+    c = min(max(frac, 0.0), 1.0) if frac == frac else frac  # np.clip (NaN stays NaN)
+    cx, cy = x0 + c * sx, y0 + c * sy
+    step0 = float(np.hypot(x1 - cx, y1 - cy))
     # The polyline: the cut point, then the first lane's vertices from k and the other lanes' (steps from k on).
-    xy = np.concatenate([cut_pt[None], full_xy[k:]])
-    d0 = full_xy[k] - cut_pt
-    step0 = np.hypot(d0[0:1], d0[1:2])
-    step = np.concatenate([step0, full_step[k:]])
-    s_full = np.concatenate([[0.0], np.cumsum(step)])
-    keep = np.concatenate([[True], step0 > _MIN_SEGMENT_M, full_keep[k:]])
-    if np.count_nonzero(keep) < 2:
+    m = full_xy.shape[0] - k  # vertices after the cut point
+    xy = np.empty((m + 1, 2))
+    xy[0] = cx, cy
+    xy[1:] = full_xy[k:]
+    step = np.empty(m)
+    step[0] = step0
+    step[1:] = full_step[k:]
+    s_full = np.empty(m + 1)
+    s_full[0] = 0.0
+    np.cumsum(step, out=s_full[1:])
+    keep = np.empty(m + 1, dtype=bool)
+    keep[0] = True
+    keep[1] = step0 > _MIN_SEGMENT_M
+    keep[2:] = full_keep[k:]
+    kept = int(np.count_nonzero(keep))
+    if kept < 2:
         return None
     starts = full_starts - (k - 1)
     starts[0] = 0
     lane_s = s_full[starts]
     lane_s[0] = -float(cut_s)
-    return Route(
-        xy_m=xy[keep], s_m=s_full[keep], lane_index=np.asarray(lanes, np.int64).copy(), lane_s_start_m=lane_s
-    )
+    if kept < m + 1:
+        xy, s_full = xy[keep], s_full[keep]
+    return Route(xy_m=xy, s_m=s_full, lane_index=np.asarray(lanes, np.int64).copy(), lane_s_start_m=lane_s)
 
 
 def _build_route_uncached(

@@ -424,16 +424,22 @@ def stack_predictions(parts: Sequence[DecodedPredictions], topic: str) -> Predic
     num_modes = np.concatenate([p.num_modes for p in parts])
     b, t = num_modes.shape[0], first.xy_m.shape[1]
     k = int(num_modes.max()) if b else 1
-    # Row r of the flat (sum K) arrays belongs to instance inst[r], as its mode number mode[r].
-    inst = np.repeat(np.arange(b), num_modes)
-    starts = np.concatenate([[0], np.cumsum(num_modes)[:-1]])
-    mode = np.arange(inst.shape[0]) - np.repeat(starts, num_modes)
-    xy = np.full((b, k, t, 2), np.nan)
-    xy[inst, mode] = np.concatenate([p.xy_m for p in parts])
-    prob = np.zeros((b, k))
-    prob[inst, mode] = np.concatenate([p.mode_prob for p in parts])
-    mask = np.zeros((b, k), dtype=bool)
-    mask[inst, mode] = True
+    if b and int(num_modes.min()) == k:  # every instance has K modes (the usual case): no padding, one copy
+        xy = np.empty((b, k, t, 2))
+        np.concatenate([p.xy_m for p in parts], out=xy.reshape(b * k, t, 2), casting="same_kind")
+        prob = np.concatenate([p.mode_prob for p in parts]).astype(np.float64).reshape(b, k)
+        mask = np.ones((b, k), dtype=bool)
+    else:
+        # Row r of the flat (sum K) arrays belongs to instance inst[r], as its mode number mode[r].
+        inst = np.repeat(np.arange(b), num_modes)
+        starts = np.concatenate([[0], np.cumsum(num_modes)[:-1]])
+        mode = np.arange(inst.shape[0]) - np.repeat(starts, num_modes)
+        xy = np.full((b, k, t, 2), np.nan)
+        xy[inst, mode] = np.concatenate([p.xy_m for p in parts])
+        prob = np.zeros((b, k))
+        prob[inst, mode] = np.concatenate([p.mode_prob for p in parts])
+        mask = np.zeros((b, k), dtype=bool)
+        mask[inst, mode] = True
     counts = [len(p.ids) for p in parts]
     return PredictionBatch(
         predictor=first.predictor,
