@@ -121,25 +121,64 @@ def classes_from_tags(
     if len(tags) == 0:
         return cls.astype(np.int8), np.zeros(b, dtype=bool)
     tag_cls, tag_prio = _tag_codes(tags, scenario_map)
-    # The batch's agents as codes into its sorted unique ids: a tag's agents become a lookup table of those,
-    # instead of a string comparison of every instance with them (np.isin) per tag.
-    names, code = np.unique(np.asarray(agent_id).astype(str), return_inverse=True)
-    code = code.reshape(-1)
-    # One vectorised pass per tag that overlaps the batch's time range: a batch spans seconds, so only the
-    # few tags of those seconds are visited, however long the log.
-    overlapping = np.flatnonzero((tags.start_ns <= t0_ns.max(initial=np.iinfo(np.int64).min)) & (tags.end_ns >= t0_ns.min(initial=np.iinfo(np.int64).max)))
-    for g in overlapping if b else ():
-        active = (t0_ns >= tags.start_ns[g]) & (t0_ns <= tags.end_ns[g])
-        if tags.agent_ids[g]:
-            ids = np.asarray(tags.agent_ids[g], dtype=str)
-            pos = np.minimum(np.searchsorted(names, ids), names.shape[0] - 1)
-            member = np.zeros(names.shape[0], dtype=bool)
-            member[pos[names[pos] == ids]] = True
-            active &= member[code]
-        better = active & (tag_prio[g] > best)
-        best[better] = tag_prio[g]
-        cls[better] = tag_cls[g]
+    if b == 0:
+        return cls.astype(np.int8), np.zeros(0, dtype=bool)
+    # Only the tags that overlap the batch's seconds are looked at, however long the log.
+    overlapping = np.flatnonzero((tags.start_ns <= t0_ns.max()) & (tags.end_ns >= t0_ns.min()))
+    scene = [g for g in overlapping.tolist() if not tags.agent_ids[g]]
+    named = [g for g in overlapping.tolist() if tags.agent_ids[g]]
+    # Every (instance, active tag) pair, found by binary search in sorted keys instead of a pass over the batch
+    # per tag. Scene tags: instances sorted by t0. Agent tags: instances sorted by (agent code, rank of t0), one
+    # key per (tag, named agent of the batch), so that a key range is "this agent, t0 within the span".
+    inst_parts, tag_parts = [], []
+    times, t_rank = np.unique(t0_ns, return_inverse=True)
+    t_rank = t_rank.reshape(-1)
+    if scene:
+        g = np.array(scene, dtype=np.int64)
+        by_t = np.argsort(t_rank, kind="stable")
+        sorted_rank = t_rank[by_t]
+        lo = np.searchsorted(sorted_rank, np.searchsorted(times, tags.start_ns[g], side="left"), side="left")
+        hi = np.searchsorted(sorted_rank, np.searchsorted(times, tags.end_ns[g], side="right"), side="left")
+        _expand(by_t, g, lo, hi, inst_parts, tag_parts)
+    if named:
+        names, code = np.unique(np.asarray(agent_id).astype(str), return_inverse=True)
+        code = code.reshape(-1)
+        lens = [len(tags.agent_ids[g]) for g in named]
+        ids = np.array([a for g in named for a in tags.agent_ids[g]], dtype=str)
+        g_of = np.repeat(np.array(named, dtype=np.int64), lens)
+        pos = np.minimum(np.searchsorted(names, ids), names.shape[0] - 1)
+        hit = names[pos] == ids  # the tag's agents that are in the batch
+        g, c = g_of[hit], pos[hit].astype(np.int64)
+        stride = times.shape[0] + 1
+        key = code.astype(np.int64) * stride + t_rank
+        by_key = np.argsort(key, kind="stable")
+        sorted_key = key[by_key]
+        lo = np.searchsorted(sorted_key, c * stride + np.searchsorted(times, tags.start_ns[g], side="left"), side="left")
+        hi = np.searchsorted(sorted_key, c * stride + np.searchsorted(times, tags.end_ns[g], side="right"), side="left")
+        _expand(by_key, g, lo, hi, inst_parts, tag_parts)
+    if inst_parts:
+        inst = np.concatenate(inst_parts)
+        tag = np.concatenate(tag_parts)
+        # Per instance: the highest priority, the first such tag among equals (the log's tag order), as a pass
+        # over the tags in order that keeps a strictly higher priority would leave it.
+        pick = np.lexsort((tag, -tag_prio[tag], inst))
+        first = np.ones(pick.size, dtype=bool)
+        first[1:] = inst[pick][1:] != inst[pick][:-1]
+        chosen = pick[first]
+        best[inst[chosen]] = tag_prio[tag[chosen]]
+        cls[inst[chosen]] = tag_cls[tag[chosen]]
     return cls.astype(np.int8), best >= 0
+
+
+def _expand(order: NDArrayInt, tag: NDArrayInt, lo: NDArrayInt, hi: NDArrayInt, inst_parts: list, tag_parts: list) -> None:
+    """Append the (instance, tag) pairs of the ranges ``order[lo[i]:hi[i]]`` of each tag ``tag[i]``."""
+    n = np.maximum(hi - lo, 0)
+    total = int(n.sum())
+    if total == 0:
+        return
+    starts = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+    inst_parts.append(order[np.arange(total) + starts])
+    tag_parts.append(np.repeat(tag, n))
 
 
 def classes_from_map(

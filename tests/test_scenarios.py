@@ -54,12 +54,13 @@ def test_priority_agent_tags_and_scene_tags():
     assert tagged.tolist() == [True, True, True, True, True, True, False]
 
 
-def test_agent_tags_match_exactly_the_named_agents_of_a_batch():
+@pytest.mark.parametrize("seed", [4, 11, 12])
+def test_agent_tags_match_exactly_the_named_agents_of_a_batch(seed: int):
     """Random tags naming agents in and out of the batch (ids sorting before, between and after the batch's)
     against a per-instance reference: the highest-priority active tag wins, scene tags apply to all."""
     from replay.scenarios import PRIORITY
 
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(seed)
     pool = ["a1", "a10", "a2", "b", "c7", "zz", "0x", "m"]
     names = ["starting_left_turn", "changing_lane_to_left", "traversing_roundabout", "following_lane_with_lead"]
     rows = []
