@@ -170,7 +170,9 @@ def test_missing_channel_error_lists_channels(tmp_path):
     (lambda d: d.replace(b'"num_modes":[2,2,2]', b'"num_modes":[2,2]'), "num_modes"),
     (lambda d: d.replace(b'"horizon_steps":10', b'"horizon_steps":12'), "xy_m"),
     (lambda d: d[:-40], "not valid JSON"),
-], ids=["num_modes_count", "shape_contradicts_horizon", "truncated_json"])
+    (lambda d: d.replace(b'"num_modes":[2,2,2]', b'"num_modes":[2,0,2]'), "'num_modes' must be >= 1"),
+    (lambda d: d.replace(b'"num_modes":[2,2,2]', b'"num_modes":[2,"x",2]'), "'num_modes' must be a list of integers"),
+], ids=["num_modes_count", "shape_contradicts_horizon", "truncated_json", "num_modes_zero", "num_modes_string"])
 def test_malformed_prediction_names_topic_time_and_field(tmp_path, mutate, fragment):
     msgs = tiny_messages()
     i = next(i for i, m in enumerate(msgs) if m[0] == "/prediction")

@@ -7,6 +7,7 @@ numpy. Decoders raise :class:`~replay.errors.LogFormatError` naming the topic, t
 from __future__ import annotations
 
 import binascii
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -383,16 +384,24 @@ def decode_prediction_message(msg: RawMessage, use_log_time: bool = False, fallb
     else:
         raise LogFormatError(f"{_where(msg)}: field 'predictor.name' is missing")
     ids = _field(obj, "ids", msg)
-    num_modes = np.asarray(_field(obj, "num_modes", msg), dtype=np.int64)
-    if not isinstance(ids, list) or num_modes.shape != (len(ids),):
-        raise LogFormatError(f"{_where(msg)}: field 'num_modes' has {num_modes.size} entries for {len(ids)} ids")
-    if np.any(num_modes < 1):
-        raise LogFormatError(f"{_where(msg)}: field 'num_modes' must be >= 1 for every agent")
+    modes = _field(obj, "num_modes", msg)
+    if type(ids) is list and type(modes) is list and len(modes) == len(ids) and all(type(m) is int and m >= 1 for m in modes):
+        num_modes = np.array(modes, dtype=np.int64)  # the writer's form, checked in Python (a few agents)
+        total = sum(modes)
+    else:
+        try:
+            num_modes = np.asarray(modes, dtype=np.int64)
+        except (TypeError, ValueError, OverflowError):
+            raise LogFormatError(f"{_where(msg)}: field 'num_modes' must be a list of integers, got {str(modes)[:80]}") from None
+        if not isinstance(ids, list) or num_modes.shape != (len(ids),):
+            raise LogFormatError(f"{_where(msg)}: field 'num_modes' has {num_modes.size} entries for {len(ids)} ids")
+        if np.any(num_modes < 1):
+            raise LogFormatError(f"{_where(msg)}: field 'num_modes' must be >= 1 for every agent")
+        total = int(num_modes.sum())
     t_steps = _field(obj, "horizon_steps", msg)
     step_s = float(_field(obj, "step_s", msg))
     if not isinstance(t_steps, int) or t_steps < 1 or not step_s > 0:
         raise LogFormatError(f"{_where(msg)}: horizon_steps must be a positive integer and step_s > 0")
-    total = int(num_modes.sum())
     return DecodedPredictions(
         predictor=predictor,
         step_s=step_s,
@@ -402,9 +411,25 @@ def decode_prediction_message(msg: RawMessage, use_log_time: bool = False, fallb
         ids=[str(i) for i in ids],
         num_modes=num_modes,
         # float32 views of the decoded bytes, as logged: stack_predictions widens them as it pads (one copy).
-        mode_prob=_array(obj, "mode_prob", msg, (total,), keep_float32=True),
-        xy_m=_array(obj, "xy_m", msg, (total, t_steps, 2), keep_float32=True),
+        mode_prob=_float32_array(obj, "mode_prob", msg, (total,)),
+        xy_m=_float32_array(obj, "xy_m", msg, (total, t_steps, 2)),
     )
+
+
+def _float32_array(obj: dict[str, Any], name: str, msg: RawMessage, shape: tuple[int, ...]) -> np.ndarray:
+    """:func:`_array` with ``keep_float32`` for a field of a known shape: a strict-base64 float32 packed array of
+    that shape is decoded directly; anything else (and any error) through :func:`_array`."""
+    value = obj.get(name)
+    if type(value) is dict and value.get("dtype") == "float32" and value.get("shape") == list(shape):
+        data = value.get("data")
+        if type(data) is str:
+            try:
+                raw = pybase64.b64decode(data, validate=True)
+            except (ValueError, binascii.Error):
+                raw = None
+            if raw is not None and len(raw) == 4 * math.prod(shape):
+                return np.frombuffer(raw, dtype=np.float32).reshape(shape)
+    return _array(obj, name, msg, shape, keep_float32=True)
 
 
 def stack_predictions(parts: Sequence[DecodedPredictions], topic: str) -> PredictionBatch:
