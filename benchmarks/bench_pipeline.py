@@ -172,7 +172,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes-mb", default="100,500", help="comma-separated log sizes to simulate")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--repeats", type=int, default=1, help="repeat each measurement, keep the fastest")
+    ap.add_argument(
+        "--repeats", type=int, default=1,
+        help="rounds of measurements (a bare read, then every configuration), interleaved; the fastest of each is kept",
+    )
     ap.add_argument(
         "--kernels", choices=("both", "numba", "numpy"), default="both",
         help="which projection path to measure (numba: the compiled kernels of the 'fast' extra)",
@@ -205,16 +208,28 @@ def main() -> None:
         path = simulated_log(size, args.seed)
         if "numba" in paths:
             measure("warm", path)  # compile once (numba's on-disk cache); runs then pay only its loading
-        bare = min((measure("bare", path) for _ in range(args.repeats)), key=lambda r: r["seconds"])
+        # Rounds: a bare read, then every configuration, repeated; the best of each is kept. Interleaving keeps a
+        # slow spell of the shared host from landing on the baseline only (or on the passes only).
+        bares: list[dict] = []
+        pipes: dict[tuple[str, int], list[dict]] = {(k, w): [] for k in paths for w in worker_counts}
+        no_spill: dict[tuple[str, int], list[float]] = {(k, w): [] for k in paths for w in worker_counts}
+        for _ in range(args.repeats):
+            bares.append(measure("bare", path))
+            for kind in paths:
+                for w in worker_counts:
+                    pipes[kind, w].append(measure("pipeline", path, kind == "numba", w))
+                    if args.without_spill:
+                        no_spill[kind, w].append(measure("pipeline", path, kind == "numba", w, spill=False)["seconds"])
+        bare = min(bares, key=lambda r: r["seconds"])
+        bare["spread"] = (min(b["seconds"] for b in bares), max(b["seconds"] for b in bares))
         for kind in paths:
             for w in worker_counts:
-                pipe = min(
-                    (measure("pipeline", path, kind == "numba", w) for _ in range(args.repeats)), key=lambda r: r["seconds"]
-                )
+                pipe = min(pipes[kind, w], key=lambda r: r["seconds"])
+                # The ratio of each round's pass to that round's bare read: the spread of the paired figures.
+                pipe["paired"] = [p["seconds"] / b["seconds"] for p, b in zip(pipes[kind, w], bares)]
                 if args.without_spill:
-                    pipe["no_spill_s"] = min(
-                        measure("pipeline", path, kind == "numba", w, spill=False)["seconds"] for _ in range(args.repeats)
-                    )
+                    pipe["no_spill_s"] = min(no_spill[kind, w])
+                    pipe["paired_no_spill"] = [t / b["seconds"] for t, b in zip(no_spill[kind, w], bares)]
                 rows.append((path, kind, w or default_workers(), bare, pipe))
         if args.main_job:
             job = measure("main", path, "numba" in paths, 0)
@@ -232,6 +247,12 @@ def main() -> None:
             f"{bare['peak_rss_mb']:8.0f}M {pipe['peak_rss_mb']:8.0f}M {worker}"
             + (f" {pipe['no_spill_s']:10.2f} {pipe['no_spill_s'] / bare['seconds']:6.2f}" if args.without_spill else "")
         )
+    if args.repeats > 1:
+        for path, kind, w, bare, pipe in rows:
+            lo, hi = bare["spread"]
+            paired = "  ".join(f"{r:.2f}" for r in pipe["paired"])
+            extra = "; without the tables " + "  ".join(f"{r:.2f}" for r in pipe["paired_no_spill"]) if args.without_spill else ""
+            print(f"rounds, {path.name} [{kind}, {w} procs]: bare {lo:.2f} to {hi:.2f} s; pass / bare of the same round: {paired}{extra}")
     if args.stages:
         for path, kind, w, _, pipe in rows:
             if pipe["parts"] == 1:

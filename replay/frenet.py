@@ -2536,7 +2536,7 @@ def _choose_successor(
             dist[k, sel] = geo.nearest_on_lane(int(c), flat[sel], extend_end=True)[0]
     dist = dist.reshape(n, g, t)
     count = use.sum(axis=1)
-    score = np.where(use[None], dist, 0.0).sum(axis=2) / np.maximum(count, 1)[None]  # (n, G)
+    score = dist.sum(axis=2) / np.maximum(count, 1)[None]  # (n, G); dist is 0.0 where a point does not count
     turn = np.abs(_wrap(geo.start_heading[successors] - geo.end_heading[lane]))
     turn = np.where(np.isfinite(turn), turn, np.pi)
     by_turn = int(np.argmin(turn))
