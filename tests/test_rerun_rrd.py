@@ -396,7 +396,10 @@ PIXEL_CHECKS = (
     ("lane surface", lambda r, g, b: _near(r, g, b, LANE_NORMAL[:3]) | _near(r, g, b, LANE_INTERSECTION[:3])
      | _near(r, g, b, LANE_ROUNDABOUT[:3]), 5000),
     ("green reliable modes", lambda r, g, b: (g > 150) & (r < 120) & (b < 140), 500),
-    ("red unreliable modes", lambda r, g, b: (r > 180) & (g < 110) & (b < 110), 500),
+    # Red by hue, not brightness: rerun 0.47's renderer blends the thin strips with the dark background, so
+    # most of their pixels are darker than UNRELIABLE (240, 60, 50) itself (on the demo: 350 pixels above
+    # r = 180, 5,252 by this test; the panels right of the view, which draw nothing red, have 4).
+    ("red unreliable modes", lambda r, g, b: (r >= 150) & (g <= 80) & (b <= 80), 500),
     ("blue interval bands", lambda r, g, b: (b > 200) & (r < 130) & (g > 100) & (g < 190), 500),
     ("yellow critical points", lambda r, g, b: (r > 200) & (g > 190) & (b < 80), 200),
     ("white agent boxes", lambda r, g, b: (r > 220) & (g > 220) & (b > 220), 300),
