@@ -1996,8 +1996,8 @@ class Route:
                 f"Route.lane_index / lane_s_start_m: expected equal shapes (L>=1,), got "
                 f"{self.lane_index.shape} and {self.lane_s_start_m.shape}"
             )
-        for a in (self.xy_m, self.s_m, self.lane_index, self.lane_s_start_m):
-            a.flags.writeable = False
+        for f in dataclasses.fields(self):
+            getattr(self, f.name).flags.writeable = False
 
     @property
     def length_m(self) -> float:

@@ -25,10 +25,9 @@ from collections.abc import Sequence
 import rerun as rr
 import rerun.blueprint as rrb
 
-__all__ = ["Bounds2D", "build_blueprint", "entity"]
+__all__ = ["Bounds2D", "build_blueprint", "entity", "time_panel"]
 
 Bounds2D = tuple[float, float, float, float]  # x_min, x_max, y_min, y_max, metres in the map frame
-
 
 
 def time_panel(timeline: str) -> rrb.TimePanel:
@@ -36,6 +35,7 @@ def time_panel(timeline: str) -> rrb.TimePanel:
     removed ``play_state`` from the blueprint's time panel; the viewer then decides)."""
     kw = {"play_state": "paused"} if "play_state" in inspect.signature(rrb.TimePanel.__init__).parameters else {}
     return rrb.TimePanel(timeline=timeline, state="collapsed", **kw)
+
 
 def entity(*parts: str) -> str:
     """An absolute entity path from unescaped parts (predictor keys hold ``@``, which must be escaped).

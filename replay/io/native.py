@@ -297,26 +297,29 @@ class TracksAccumulator:
 _TRACK_ARRAYS = (("xy_m", 2), ("heading_rad", 1), ("velocity_m_per_s", 2), ("size_m", 2))
 
 
+def _strict_float32(value: Any, shape: list[int]) -> bytes | None:
+    """The decoded bytes of ``value`` when it is a float32 packed array of ``shape`` in strict base64 with the
+    matching byte count, as uqreplay writes them; else None (the caller then goes through
+    :func:`replay.io.packed.unpack`, with its checks, fallbacks and messages)."""
+    if type(value) is not dict or value.get("dtype") != "float32" or value.get("shape") != shape:
+        return None
+    data = value.get("data")
+    if type(data) is not str:
+        return None
+    try:
+        raw = pybase64.b64decode(data, validate=True)
+    except (ValueError, binascii.Error):
+        return None
+    return raw if len(raw) == 4 * math.prod(shape) else None
+
+
 def _float32_bytes(obj: dict[str, Any], n: int) -> tuple[bytes, bytes, bytes, bytes] | None:
-    """The decoded bytes of a track message's four arrays when each is a strict-base64 float32 packed array
-    of the shape its ``n`` ids imply, as uqreplay writes them; else None (the caller then unpacks them, with
-    the checks and messages of :func:`replay.io.packed.unpack`)."""
+    """The decoded bytes of a track message's four arrays when each is in the writer's form
+    (:func:`_strict_float32`) with the shape its ``n`` ids imply; else None."""
     out = []
     for name, width in _TRACK_ARRAYS:
-        value = obj.get(name)
-        if type(value) is not dict or value.get("dtype") != "float32":
-            return None
-        shape = value.get("shape")
-        if shape != ([n, 2] if width == 2 else [n]):
-            return None
-        data = value.get("data")
-        if type(data) is not str:
-            return None
-        try:
-            raw = pybase64.b64decode(data, validate=True)
-        except (ValueError, binascii.Error):
-            return None
-        if len(raw) != 4 * n * width:
+        raw = _strict_float32(obj.get(name), [n, 2] if width == 2 else [n])
+        if raw is None:
             return None
         out.append(raw)
     return out[0], out[1], out[2], out[3]
@@ -417,18 +420,11 @@ def decode_prediction_message(msg: RawMessage, use_log_time: bool = False, fallb
 
 
 def _float32_array(obj: dict[str, Any], name: str, msg: RawMessage, shape: tuple[int, ...]) -> np.ndarray:
-    """:func:`_array` with ``keep_float32`` for a field of a known shape: a strict-base64 float32 packed array of
-    that shape is decoded directly; anything else (and any error) through :func:`_array`."""
-    value = obj.get(name)
-    if type(value) is dict and value.get("dtype") == "float32" and value.get("shape") == list(shape):
-        data = value.get("data")
-        if type(data) is str:
-            try:
-                raw = pybase64.b64decode(data, validate=True)
-            except (ValueError, binascii.Error):
-                raw = None
-            if raw is not None and len(raw) == 4 * math.prod(shape):
-                return np.frombuffer(raw, dtype=np.float32).reshape(shape)
+    """:func:`_array` with ``keep_float32`` for a field of a known shape: the writer's form
+    (:func:`_strict_float32`) is decoded directly; anything else (and any error) through :func:`_array`."""
+    raw = _strict_float32(obj.get(name), list(shape))
+    if raw is not None:
+        return np.frombuffer(raw, dtype=np.float32).reshape(shape)
     return _array(obj, name, msg, shape, keep_float32=True)
 
 
