@@ -255,6 +255,8 @@ def predict_log(
         Path(log), Path(out), NewChannel(cfg.topic, native.SCHEMA_PREDICTIONS, meta),
         _messages(predict_batches(contents.tracks, lane_map, cfg, stats)), ("uqreplay.predict", record),
     )
+    for text in report.skipped:
+        warn(text)
     if report.truncated:
         warn(
             f"{log}: damaged or truncated ({report.truncated}); copied the {report.original_messages} messages "

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import heapq
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
@@ -39,6 +39,7 @@ class CopyReport:
     original_messages: int = 0
     new_messages: int = 0
     truncated: str = ""
+    skipped: list[str] = field(default_factory=list)  # one warning per damaged chunk left out
 
 
 def copy_with_channel(
@@ -92,4 +93,5 @@ def copy_with_channel(
         w.finish()
     report.original_messages = copier.original_messages
     report.truncated = copier.damage
+    report.skipped = copier.skipped
     return report

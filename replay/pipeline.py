@@ -38,7 +38,7 @@ if TYPE_CHECKING:  # the calibration stages (and scipy) are imported when they r
     from replay.reliability import Family, RiskConfig
 
 
-_KINDS = ("complete", "partial", "no_future", "dropped_nonfinite")
+_KINDS = ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")
 
 
 @dataclass
@@ -49,14 +49,16 @@ class Counts:
     partial: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SCENARIO_LABELS, 0))
     no_future: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SCENARIO_LABELS, 0))
     dropped_nonfinite: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SCENARIO_LABELS, 0))
+    dropped_no_start: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SCENARIO_LABELS, 0))
     messages: int = 0
 
-    def add(self, scenario: np.ndarray, completeness: np.ndarray, nonfinite: np.ndarray) -> None:
-        """Count one batch."""
+    def add(self, scenario: np.ndarray, completeness: np.ndarray, nonfinite: np.ndarray, no_start: np.ndarray) -> None:
+        """Count one batch (``nonfinite`` and ``no_start`` are disjoint: see :func:`align_batch`)."""
         for cls in ScenarioClass:
             in_cls = scenario == int(cls)
             self.dropped_nonfinite[cls.label] += int((in_cls & nonfinite).sum())
-            ok = in_cls & ~nonfinite
+            self.dropped_no_start[cls.label] += int((in_cls & no_start).sum())
+            ok = in_cls & ~nonfinite & ~no_start
             self.complete[cls.label] += int((ok & (completeness == Completeness.COMPLETE)).sum())
             self.partial[cls.label] += int((ok & (completeness == Completeness.PARTIAL)).sum())
             self.no_future[cls.label] += int((ok & (completeness == Completeness.NO_FUTURE)).sum())
@@ -92,11 +94,15 @@ def align_batch(
     contents: LogContents,
     cfg: ReadConfig,
     scenario_map: ScenarioMap,
-) -> tuple[Aligned, np.ndarray]:
+) -> tuple[Aligned, np.ndarray, np.ndarray]:
     """Align one batch, project it into Frenet coordinates and classify its scenarios.
 
     Returns:
-        the :class:`Aligned` batch, and (B,) bool marking instances dropped for NaN or infinite coordinates.
+        the :class:`Aligned` batch; (B,) bool marking instances dropped for NaN or infinite coordinates; and
+        (B,) bool marking the others dropped because their agent was not observed at t0 (no track row within
+        ``max_gap_s`` on both sides) while some of their future was: without the start there is no reference
+        route, so every Frenet error would be NaN. (An instance with no observed future at all stays
+        ``no_future``.)
     """
     obs = align(_tracks_for(batch, contents, cfg.max_gap_s), batch, cfg.max_gap_s)
     mask = batch.mode_mask
@@ -127,7 +133,12 @@ def align_batch(
         err_sd_m=fr.err_sd_m,
         route_id=fr.route_id,
     )
-    return aligned, nonfinite
+    no_start = ~_finite_rows(obs.start_xy_m) & (obs.completeness != Completeness.NO_FUTURE) & ~nonfinite
+    return aligned, nonfinite, no_start
+
+
+def _finite_rows(xy: np.ndarray) -> np.ndarray:
+    return np.isfinite(xy[:, 0]) & np.isfinite(xy[:, 1])
 
 
 def _tracks_for(batch: PredictionBatch, contents: LogContents, max_gap_s: float) -> Tracks:
@@ -197,13 +208,13 @@ def _align_range(
         for info, batch in prefetched(iter_prediction_batches(contents, cfg, report, time_range)):
             # One key per channel and configuration (T, step_s, first_step): see replay.io.log.
             key = batch.predictor.key
-            aligned, nonfinite = align_batch(batch, contents, cfg, scenario_map)
-            counts[key].add(aligned.scenario, aligned.completeness, nonfinite)
+            aligned, nonfinite, no_start = align_batch(batch, contents, cfg, scenario_map)
+            counts[key].add(aligned.scenario, aligned.completeness, nonfinite, no_start)
             counts[key].messages += int(np.unique(batch.log_time_ns).size)
             if key not in stores:
                 keys_of_topic[info.topic].append(key)
                 stores[key] = _PredictorStore(work_dir, key, batch)
-            stores[key].write(aligned, keep=~nonfinite)
+            stores[key].write(aligned, keep=~(nonfinite | no_start))
             if progress is not None:
                 progress(batch.num_instances)
     finally:
@@ -291,6 +302,12 @@ def _run_alignment(
         dropped = c.total("dropped_nonfinite")
         if dropped:
             warnings.append(f"{key}: dropped {dropped} instances with NaN or infinite coordinates")
+        dropped = c.total("dropped_no_start")
+        if dropped:
+            warnings.append(
+                f"{key}: dropped {dropped} instances whose agent has no track within --max-gap-s of t0 (no start for "
+                "the reference route); a gap in the tracks, or a damaged stretch of the log"
+            )
     return AlignmentResult(
         contents=contents,
         counts=dict(counts),

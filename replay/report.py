@@ -57,11 +57,11 @@ def print_alignment(result) -> None:
         c = result.counts[key]
         for label in (*SCENARIO_LABELS, "all"):
             if label == "all":
-                vals = [c.total(k) for k in ("complete", "partial", "no_future", "dropped_nonfinite")]
+                vals = [c.total(k) for k in ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")]
             else:
-                vals = [getattr(c, k)[label] for k in ("complete", "partial", "no_future", "dropped_nonfinite")]
+                vals = [getattr(c, k)[label] for k in ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")]
             rows.append([key, label, *(str(v) for v in vals)])
-    click.echo(_table(["predictor", "scenario", "complete", "partial", "no_future", "dropped_nonfinite"], rows))
+    click.echo(_table(["predictor", "scenario", "complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start"], rows))
 
 
 def _fmt(x: float, digits: int = 3) -> str:

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import struct
+from io import BytesIO
+
 import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.records import Chunk
+from mcap.stream_reader import breakup_chunk
 
 from replay.io import native
 from replay.model import LaneMap, PredictionBatch, PredictorId
@@ -56,3 +62,26 @@ def tiny_messages(
         msgs.append(("/prediction", native.SCHEMA_PREDICTIONS, t + 50 * MS, native.encode_prediction_frame(batch, np.arange(n_agents))))
     msgs.sort(key=lambda m: m[2])
     return msgs
+
+
+def chunk_records(data: bytes) -> list[tuple[int, list]]:
+    """(byte offset, the records mcap's own code parses out of it) of every chunk of an MCAP file's bytes,
+    found by walking its records."""
+    out, pos = [], 8
+    while True:
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            out.append((pos, breakup_chunk(Chunk.read(ReadDataStream(BytesIO(data[pos + 9 : pos + 9 + length]))))))
+        if op == 0x0F:  # data end
+            return out
+        pos += 9 + length
+
+
+def flip_in_chunk(data: bytes, offset: int) -> bytes:
+    """``data`` with one byte of the compressed records of the chunk at ``offset`` flipped: its CRC fails, its
+    frame (record lengths) stays intact."""
+    (n,) = struct.unpack_from("<I", data, offset + 9 + 28)  # the compression string's length
+    records_at = offset + 9 + 28 + 4 + n + 8
+    bad = bytearray(data)
+    bad[records_at + 100] ^= 0xFF
+    return bytes(bad)

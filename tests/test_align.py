@@ -246,3 +246,29 @@ def test_pass_aligns_against_windows_as_against_the_whole_tracks(demo_log, monke
     for w, f in zip(windowed, whole):
         for name in ("agent_index", "gt_xy_m", "gt_valid", "completeness", "start_xy_m", "start_heading_rad"):
             np.testing.assert_array_equal(getattr(w, name), getattr(f, name), err_msg=name)
+
+
+def test_instances_without_a_start_are_dropped_counted_and_reported(tmp_path) -> None:
+    """A gap in the tracks around one prediction's t0 (0.8 s, more than max_gap_s): its 3 instances have a
+    partly observed future but no start, so no reference route. They are dropped, counted per class as
+    dropped_no_start and named in a warning, and kept out of the tables (which hold the complete instances); the neighbouring messages' instances
+    (whose start is observed and whose future crosses the gap) stay, as partial."""
+    from logs import T0, tiny_messages
+
+    from replay.config import ReadConfig
+    from replay.io.native_writer import write_messages
+    from replay.pipeline import load_instances, run_alignment
+
+    t_gap = T0 + 3000 * MS
+    msgs = [m for m in tiny_messages(duration_ms=6000) if not (m[0] == "/tracks" and abs(m[2] - t_gap) < 400 * MS)]
+    log = tmp_path / "gap.mcap"
+    write_messages(log, msgs)
+    res = run_alignment(log, ReadConfig(workers=1), work_dir=tmp_path / "work")
+    [counts] = res.counts.values()
+    assert counts.total("dropped_no_start") == 3 and counts.dropped_no_start["normal_driving"] == 3
+    assert counts.total("dropped_nonfinite") == 0
+    assert counts.total("partial") == 3 + 3 + 3  # the 2 s and 2.5 s messages' futures cross the gap; 5.5 s runs past the end
+    assert any("dropped 3 instances whose agent has no track within --max-gap-s of t0" in w for w in res.warnings)
+    [store] = res.stores.values()
+    t0 = load_instances(store).t0_ns
+    assert t_gap not in set(t0.tolist()) and t0.size == counts.total("complete") == 24

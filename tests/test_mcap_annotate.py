@@ -21,7 +21,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from logs import MS, T0, straight_map, tiny_messages
+from logs import MS, T0, chunk_records, flip_in_chunk, straight_map, tiny_messages
 from replay.config import ReadConfig
 from replay.conformal import save_calibration
 from replay.errors import CalibrationError, InputError
@@ -550,6 +550,40 @@ def test_truncated_input_is_salvaged_and_reported(tmp_path: Path) -> None:
                 salvaged[(channel.topic, m.log_time, m.publish_time, m.sequence, m.data)] += 1
     assert salvaged and message_multiset(records(out), NEW_TOPICS) == salvaged
     assert 0 < counts[TOPIC_INTERVALS] == sum(1 for k in salvaged if k[0] == "/prediction")
+
+
+def test_a_damaged_chunk_is_left_out_and_the_rest_copied(tmp_path: Path) -> None:
+    """A chunk whose CRC fails: the copy leaves out its messages, with a warning naming its byte offset, and
+    copies and annotates every other chunk, the ones after it included."""
+    from replay.io.mcap_source import ReadReport
+
+    full = write_input(tmp_path / "full.mcap", noisy_messages(n_agents=8, duration_ms=20_000))
+    data = full.read_bytes()
+    chunks = chunk_records(data)
+    assert len(chunks) >= 4
+    offset, lost_records = chunks[1]
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(flip_in_chunk(data, offset))
+    result = run_default(bad)
+    report = ReadReport(bad)
+    out = tmp_path / "bad.uq.mcap"
+    counts = write_annotated_mcap(bad, result, out, report=report)
+    want = message_multiset(records(full))
+    ch = records(full)["channels"]
+    lost = Counter(
+        (ch[m.channel_id].topic, m.log_time, m.publish_time, m.sequence, m.data) for m in lost_records if type(m).__name__ == "Message"
+    )
+    assert lost and message_multiset(records(out), NEW_TOPICS) == want - lost
+    [warning] = [w for w in report.warnings if "damaged" in w]
+    assert f"the chunk at byte {offset}," in warning and "the copy leaves out its messages" in warning
+    warnings = result.alignment.warnings
+    assert any(f"the chunk at byte {offset}," in w and "skipped its messages" in w for w in warnings)
+    # Instances whose agent's track at t0 was in the lost chunk are dropped and said so (not calibrated on NaN).
+    assert sum(c.total("dropped_no_start") for c in result.alignment.counts.values()) > 0
+    assert any("no track within --max-gap-s of t0" in w for w in warnings)
+    # One interval message per prediction message left, but for the one just after the lost chunk: none of its
+    # agents has a track row within max_gap_s before its t0, so it has no instance to annotate.
+    assert counts[TOPIC_INTERVALS] == sum(n for k, n in (want - lost).items() if k[0] == "/prediction") - 1
 
 
 @pytest.mark.parametrize(

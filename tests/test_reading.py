@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from replay.config import ReadConfig, Role, TopicMap
@@ -18,7 +17,7 @@ from replay.io.log import iter_prediction_batches, read_log
 from replay.io.mcap_source import ReadReport, iter_messages
 from replay.io.native_writer import write_messages
 from replay.io.schemas import schema_bytes
-from logs import T0, tiny_messages
+from logs import T0, chunk_records, flip_in_chunk, tiny_messages
 
 
 def _write_custom(path: Path, msgs, *, summary: bool = True, repeat: bool = True, chunk_size: int = 1024 * 1024, extra_channel: bool = False):
@@ -99,20 +98,40 @@ def test_truncated_demo_log_yields_complete_chunks(demo_log, tmp_path):
     assert any("salvaged" in w for w in report.warnings)
 
 
-def test_crc_mismatch_is_detected(tmp_path):
+@pytest.mark.parametrize(
+    ("summary", "order", "reader"),
+    [(True, True, "seeking"), (True, False, "non-seeking (file order)"), (False, False, "non-seeking")],
+    ids=["seeking", "file-order", "no-summary"],
+)
+def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_are_read(tmp_path, summary, order, reader):
+    """A flipped byte inside a chunk fails its CRC: that chunk's messages are left out, with a warning naming
+    its byte offset, and every other chunk's messages are read, the ones after it included."""
     src = tmp_path / "ok.mcap"
-    _write_custom(src, tiny_messages(duration_ms=20000), chunk_size=16 * 1024)
-    data = bytearray(src.read_bytes())
-    with src.open("rb") as f:
-        chunk = make_reader(f).get_summary().chunk_indexes[2]
-    # Chunk record: opcode, length, start, end, uncompressed size, CRC, compression string, records length.
-    records_at = chunk.chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4 + 4 + len(chunk.compression) + 8
-    data[records_at + 100] ^= 0xFF  # one flipped bit pattern inside the chunk's compressed records
+    msgs = tiny_messages(duration_ms=20000)
+    _write_custom(src, msgs, chunk_size=16 * 1024, summary=summary)
+    data = src.read_bytes()
+    chunks = chunk_records(data)
+    assert len(chunks) >= 6
+    offset, lost_records = chunks[2]
+    lost = {(m.log_time, m.data) for m in lost_records if hasattr(m, "log_time") and hasattr(m, "data")}
+    assert lost
     bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
+    bad.write_bytes(flip_in_chunk(data, offset))
     report = ReadReport(bad)
-    _all_messages(bad, report)
-    assert report.truncated and report.damage  # reading stopped at the damage, with a reason
+    got = [(c.topic, m.log_time, m.data) for _, c, m in iter_messages(bad, None, report, log_time_order=order)]
+    want = [(t, lt, d) for t, _, lt, d in msgs if (lt, d) not in lost]
+    assert report.reader == reader
+    assert sorted(got) == sorted(want) and len(got) == len(msgs) - len(lost)
+    assert max(lt for _, lt, _ in got) == max(lt for _, _, lt, _ in msgs)  # the last chunk was read
+    assert report.skipped_chunks == 1 and report.truncated and "CRC" in report.damage
+    [warning] = report.warnings
+    assert f"the chunk at byte {offset}," in warning and "skipped its messages" in warning
+    # A time range (the worker processes' reads) skips it the same way.
+    if summary:
+        report = ReadReport(bad)
+        t_mid = sorted(lt for _, lt, _ in want)[len(want) // 2]
+        got = [(c.topic, m.log_time, m.data) for _, c, m in iter_messages(bad, None, report, time_range=(None, t_mid))]
+        assert sorted(got) == sorted(w for w in want if w[1] < t_mid) and report.skipped_chunks == 1
 
 
 def test_unknown_schema_is_ignored_and_listed(tmp_path):

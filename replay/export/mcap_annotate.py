@@ -757,6 +757,7 @@ def write_annotated_mcap(
                 new_channel(key)  # present even when no frame was annotated
         start_ns = copier.start_ns or 0
         rep.original_messages = copier.original_messages
+        rep.warnings.extend(copier.skipped)
         if copier.damage:
             # A truncated recording: keep every complete chunk already copied (DESIGN "Reading").
             rep.truncated = True

@@ -4,7 +4,8 @@ Both writers that add channels to a log (the annotator, ``uqreplay predict``) co
 :class:`RecordCopier`: schemas, channels, attachments and metadata records are written as they come, in file
 order, and messages are yielded as merge items, to be merged by log time with the added messages
 (``heapq.merge``). Only the numeric ids are new; message indexes, chunk indexes and statistics are rebuilt
-by the writer. A damaged or truncated file keeps every record read before the damage.
+by the writer. A damaged chunk is left out (its frame intact, the records after it are copied); a truncated
+file keeps every record read before the cut.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, 
 from mcap.writer import Writer
 
 from replay.errors import InputError, LogFormatError
-from replay.io.mcap_source import DAMAGE_ERRORS, iter_all_records_for_copy
+from replay.io.mcap_source import DAMAGE_ERRORS, damaged_chunk_warning, iter_all_records_for_copy
 
 # Merge items: (log_time, source rank, seq, channel key, publish_time, sequence, data). The first three are
 # unique together, so the merge never compares the rest. The copied messages have rank 0 and the output
@@ -39,6 +40,7 @@ class RecordCopier:
         start_ns: the smallest log time of the copied messages (None before the first).
         original_messages: messages copied so far.
         damage: "" or the error that stopped the copy early (a damaged or truncated file).
+        skipped: one warning per damaged chunk left out of the copy.
     """
 
     def __init__(
@@ -47,7 +49,8 @@ class RecordCopier:
         self._path = path
         self._reserved = frozenset(reserved)
         self._hint = reserved_hint
-        self._records = iter_all_records_for_copy(path)
+        self.skipped: list[str] = []
+        self._records = iter_all_records_for_copy(path, self._skip)
         self.damage = ""
         self.original_messages = 0
         self.start_ns: int | None = None
@@ -60,6 +63,9 @@ class RecordCopier:
         self.writer = writer_factory(first.profile)
         self._schemas: dict[int, int] = {}
         self._channels: dict[int, int] = {}
+
+    def _skip(self, offset: int, span: tuple[int, int] | None, exc: BaseException) -> None:
+        self.skipped.append(damaged_chunk_warning(self._path, offset, span, exc, "the copy leaves out its messages"))
 
     def _next(self) -> object | None:
         try:
