@@ -33,3 +33,40 @@ def test_freed_heap_blocks_go_back_to_the_os() -> None:
     ok, before, after = out.stdout.split()
     assert ok == "True"
     assert float(before) - float(after) > 150, (before, after)
+
+
+_REUSE = """
+import resource, numpy as np
+from replay.memory import keep_freed_memory
+from replay import _kernels
+def faults(work):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    work()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+def batches():  # what a batch of the pass does: a few arrays of some MB, made, filled and freed
+    for _ in range(20):
+        a = [np.empty((4056, 80)) for _ in range(4)]
+        for x in a:
+            x.fill(1.0)
+        del a
+batches()
+default = faults(batches)
+ok = keep_freed_memory()
+batches()
+kept = faults(batches)
+print(ok, default, kept)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="mallopt is glibc's (Linux)")
+def test_keeping_freed_memory_stops_batches_refaulting_their_pages() -> None:
+    """In a fresh process: 20 rounds of four 2.6 MB arrays made, filled and freed fault in their pages again
+    and again under glibc's defaults (3,137 faults here), and not at all once keep_freed_memory is set; with a
+    MALLOC_ variable in the environment the setting is left alone."""
+    out = subprocess.run([sys.executable, "-c", _REUSE], capture_output=True, text=True, check=True)
+    ok, default, kept = out.stdout.split()
+    assert ok == "True"
+    assert int(default) > 1000 and int(kept) < 50, (default, kept)
+    env = {**__import__("os").environ, "MALLOC_TRIM_THRESHOLD_": "131072"}
+    out = subprocess.run([sys.executable, "-c", _REUSE], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.split()[0] == "False"

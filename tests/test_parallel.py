@@ -235,3 +235,24 @@ def test_a_malformed_message_in_a_workers_range_stops_the_pass_with_its_line(dem
     with pytest.raises(LogFormatError, match=rf"topic /prediction/v1 at log time {msgs[last][2]}: .*xy_m"):
         run_alignment(bad, ReadConfig(workers=2), work_dir=tmp_path / "w")
     assert mp.active_children() == []
+
+
+def test_a_track_window_holds_what_was_asked_and_is_reused_inside_itself(demo_log) -> None:
+    """TrackSource.window builds a window a quarter of its span wider on each side: it holds every row of
+    the seconds asked for (the same rows as the whole tracks have there), and a later request inside it gets
+    the same object back; one outside builds a new window."""
+    cfg = ReadConfig(workers=1)
+    source = log_mod.read_log(demo_log, cfg).track_source
+    full = log_mod.read_log(demo_log, cfg).tracks
+    t_min = int(full.t_ns.min())
+    lo, hi = t_min + 20 * 10**9, t_min + 40 * 10**9
+    w = source.window(lo, hi)
+    assert source.window(lo + 10**9, hi + 5 * 10**9) is w  # within the 5 s of padding
+    assert source.window(lo - 6 * 10**9, hi) is not w
+    inside = (full.t_ns >= lo) & (full.t_ns <= hi)
+    got = (w.t_ns >= lo) & (w.t_ns <= hi)
+    assert w.t_ns.size > got.sum() > 1000  # wider than asked
+    np.testing.assert_array_equal(w.t_ns[got], full.t_ns[inside])
+    np.testing.assert_array_equal(w.xy_m[got], full.xy_m[inside])
+    np.testing.assert_array_equal(w.agent_index[got], full.agent_index[inside])
+    assert w.agent_ids.tolist() == full.agent_ids.tolist()

@@ -51,18 +51,33 @@ class TrackSource:
         self._build = build
         self._window = window
         self._full: Tracks | None = None
+        self._last: tuple[int, int, Tracks] | None = None  # the last window built: (t_lo, t_hi, its tracks)
 
     def full(self) -> Tracks:
         """Every agent's whole track."""
         if self._full is None:
             self._full = self._build()
+            self._last = None
         return self._full
 
     def window(self, t_lo_ns: int, t_hi_ns: int) -> Tracks:
-        """The observations in [t_lo_ns, t_hi_ns], every agent listed with its index in :meth:`full`."""
+        """At least the observations in [t_lo_ns, t_hi_ns], every agent listed with its index in :meth:`full`.
+
+        A window is built a quarter of its span wider on each side and kept, and a later request inside it gets
+        it again: the streaming pass asks for nearly the same seconds once per predictor, and consecutive
+        batches overlap by a horizon. Alignment gives the same results on any window that holds the one asked
+        for (an observation outside it is farther than ``max_gap_s`` from every time that batch interpolates).
+        """
         if self._window is None or self._full is not None:
             return self.full()
-        return self._window(t_lo_ns, t_hi_ns)
+        last = self._last
+        if last is not None and last[0] <= t_lo_ns and t_hi_ns <= last[1]:
+            return last[2]
+        pad = max(0, t_hi_ns - t_lo_ns) // 4
+        lo, hi = t_lo_ns - pad, t_hi_ns + pad
+        tracks = self._window(lo, hi)
+        self._last = (lo, hi, tracks)
+        return tracks
 
 
 @dataclass
