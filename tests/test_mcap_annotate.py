@@ -790,3 +790,28 @@ def test_band_outline_in_blocks_equals_one_pass(monkeypatch: pytest.MonkeyPatch)
     assert blocked.shape == whole.shape == (600, 3, 15, 2) and blocked.dtype == whole.dtype == np.float64
     assert np.array_equal(blocked, whole, equal_nan=True)
     assert np.isfinite(whole[0]).all() and np.isnan(whole[5, 1]).all()
+
+
+def test_without_a_summary_a_damaged_first_chunk_still_gives_an_annotated_copy(tmp_path: Path) -> None:
+    """No summary, and the chunk holding the channel records damaged: the copy leaves out that chunk and
+    the messages on the channels it defined, says how many, and copies the rest (not an error)."""
+    from replay.io.mcap_copy import RecordCopier
+
+    full = write_input(tmp_path / "full.mcap", noisy_messages(n_agents=8, duration_ms=20_000), summary=False)
+    data = full.read_bytes()
+    offset, first = chunk_records(data)[0]
+    assert any(type(r).__name__ == "Channel" for r in first)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(flip_in_chunk(data, offset))
+    out = tmp_path / "copy.mcap"
+    with out.open("wb") as f:
+        def make(profile: str) -> Writer:
+            w = Writer(f)
+            w.start(profile=profile)
+            return w
+        copier = RecordCopier(bad, make, set(), "")
+        items = list(copier.messages())
+        copier.writer.finish()
+    later = sum(1 for _, recs in chunk_records(data)[1:] for r in recs if type(r).__name__ == "Message")
+    assert len(copier.skipped) == 2 and f"the chunk at byte {offset}," in copier.skipped[0]
+    assert 0 < later - len(items) and f"leaves out {later - len(items)} messages on channels" in copier.skipped[1]

@@ -311,3 +311,27 @@ def test_the_indexed_reader_yields_what_mcaps_seeking_reader_yields(tmp_path: Pa
                 got.append((c.id, m.log_time, m.data))
         outs.append(got)
     assert outs[0] == outs[1] and len(outs[0]) > 0
+
+
+def test_without_a_summary_a_lost_channel_definition_is_counted_not_an_error_per_chunk(tmp_path):
+    """No summary and the first chunk (which defines the schemas and channels) damaged: one warning for the
+    chunk and one count of the later messages whose channel is unknown, not one error per chunk after it."""
+    src = tmp_path / "ok.mcap"
+    msgs = tiny_messages(duration_ms=20000)
+    _write_custom(src, msgs, chunk_size=16 * 1024, summary=False)
+    data = src.read_bytes()
+    chunks = chunk_records(data)
+    offset, first = chunks[0]
+    defined = {r.id for r in first if type(r).__name__ == "Channel"}
+    assert defined  # the first chunk defines channels
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(flip_in_chunk(data, offset))
+    report = ReadReport(bad)
+    got = list(iter_messages(bad, None, report, log_time_order=False))
+    later = sum(1 for _, recs in chunks[1:] for r in recs if type(r).__name__ == "Message")
+    on_lost = sum(1 for _, recs in chunks[1:] for r in recs if type(r).__name__ == "Message" and r.channel_id in defined)
+    assert report.skipped_chunks == 1 and on_lost > 0
+    assert all(m.channel_id not in defined for _, _, m in got)  # what is read is on channels defined later
+    assert len(report.warnings) == 2
+    assert f"the chunk at byte {offset}," in report.warnings[0]
+    assert f"skipped {later - len(got)} messages on channels that no record defines" in report.warnings[1]

@@ -90,13 +90,21 @@ class RecordCopier:
     def messages(self) -> Iterator[Item]:
         """Merge items of the input's messages, in file order; the other records are written on the way."""
         w = self.writer
-        seq = 0
+        seq = lost = 0
         while True:
             rec = self._next()
             if rec is None or isinstance(rec, (DataEnd, Footer)):
+                if lost:
+                    self.skipped.append(
+                        f"{self._path}: the copy leaves out {lost} messages on channels whose channel record was in a "
+                        "damaged chunk"
+                    )
                 return  # the summary section only repeats what the data section defined
             if isinstance(rec, Message):
                 cid = self._channels.get(rec.channel_id)
+                if cid is None and self.skipped:  # its channel record was in a chunk left out
+                    lost += 1
+                    continue
                 if cid is None:
                     raise LogFormatError(
                         f"{self._path}: message at log time {rec.log_time} on channel {rec.channel_id}, which no "

@@ -128,13 +128,15 @@ def _scan_chunk(
     schemas: dict[int, Schema],
     define: bool = False,
     topics: set[str] | None = None,
+    undefined: list[int] | None = None,
 ) -> list[tuple[int, int, tuple[Schema | None, Channel, Message]]]:
     """The messages of one chunk's decompressed records, as (log time, place in the chunk, item).
 
     Message records are sliced out of the bytes. Only channels in ``wanted`` (None: all) and log times in
     ``[lo, hi)`` are kept. With ``define``, the chunk's schema and channel records are parsed into ``schemas``
     and ``channels`` on the way (a file without a summary defines them there), and a new channel of ``topics``
-    (None: all) joins ``wanted``; else those records are skipped.
+    (None: all) joins ``wanted``; else those records are skipped. With ``undefined``, a message on a channel
+    that no record has defined (its definition was in a damaged chunk) is counted in ``undefined[0]``.
 
     Raises:
         McapError: the records do not fill the chunk exactly, or a message's channel is not defined.
@@ -154,6 +156,8 @@ def _scan_chunk(
                 msg = Message(channel_id=cid, sequence=seq, log_time=log_time, publish_time=publish_time,
                               data=data[pos + 31 : pos + 9 + length])
                 out.append((log_time, index, (schema, channel, msg)))
+            elif undefined is not None and cid not in channels:
+                undefined[0] += 1
         elif define and op in (_OP_SCHEMA, _OP_CHANNEL):
             stream = ReadDataStream(io.BytesIO(data[pos + 9 : pos + 9 + length]))
             if op == _OP_SCHEMA:
@@ -248,18 +252,19 @@ def _chunk_length(chunk: Chunk) -> int:
 
 
 def _stream_messages(
-    f: BinaryIO, topics: set[str] | None, on_damage: OnDamage
+    f: BinaryIO, topics: set[str] | None, on_damage: OnDamage, undefined: list[int]
 ) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """The messages of ``topics`` in file order, from the records alone (a file without a usable summary).
 
     Chunks are read whole and their records sliced as :func:`_indexed_messages` does. A chunk whose CRC,
     compression or records are damaged, while its frame is intact, is reported to ``on_damage`` and skipped;
     the records after it are read (then the data section's CRC cannot match: that is not reported again).
-    Damage to the frame itself (a truncated file, a wrong record length) raises: nothing after it can be
-    found."""
+    Messages on channels that no record defines (their definition was in such a chunk) are counted in
+    ``undefined[0]`` and skipped. Damage to the frame itself (a truncated file, a wrong record length) raises:
+    nothing after it can be found."""
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    wanted: set[int] | None = None if topics is None else set()
+    wanted: set[int] = set()
     skipped = False
     records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
     while True:
@@ -275,7 +280,7 @@ def _stream_messages(
             offset = f.tell() - _chunk_length(rec)
             try:
                 stream, size = get_chunk_data_stream(rec, validate_crc=True)
-                found = _scan_chunk(stream.read(size), offset, wanted, -1, 1 << 64, channels, schemas, True, topics)
+                found = _scan_chunk(stream.read(size), offset, wanted, -1, 1 << 64, channels, schemas, True, topics, undefined)
             except DAMAGE_ERRORS as exc:
                 skipped = True
                 on_damage(offset, (rec.message_start_time, rec.message_end_time), exc)
@@ -285,14 +290,14 @@ def _stream_messages(
         elif isinstance(rec, Message):
             channel = channels.get(rec.channel_id)
             if channel is None:
-                raise McapError(f"a message at log time {rec.log_time} is on channel {rec.channel_id}, which no record defines")
-            if wanted is None or rec.channel_id in wanted:
+                undefined[0] += 1
+            elif rec.channel_id in wanted:
                 yield (schemas.get(channel.schema_id) if channel.schema_id else None), channel, rec
         elif isinstance(rec, Schema):
             schemas.setdefault(rec.id, rec)
         elif isinstance(rec, Channel) and rec.id not in channels:
             channels[rec.id] = rec
-            if wanted is not None and rec.topic in topics:
+            if topics is None or rec.topic in topics:
                 wanted.add(rec.id)
 
 
@@ -325,6 +330,7 @@ def iter_messages(
     summary, reason = read_summary(path)
     if time_range is not None and summary is None:
         raise ValueError(f"{path}: a time range needs the summary's chunk index ({reason})")
+    undefined = [0]  # messages on channels whose definition is lost (the reader without a summary)
     with path.open("rb") as f:
 
         def skipped(offset: int, span: tuple[int, int] | None, exc: BaseException) -> None:
@@ -347,14 +353,23 @@ def iter_messages(
         else:
             report.reader = "non-seeking"
             report.fallback_reason = reason
-            it = _stream_messages(f, wanted, skipped)
+            it = _stream_messages(f, wanted, skipped, undefined)
+        def lost_channels() -> None:
+            if undefined[0]:
+                report.warn(
+                    f"{path}: skipped {undefined[0]} messages on channels that no record defines (their channel "
+                    "record was in a damaged chunk)"
+                )
+
         read_here = 0  # messages of the named topics
         while True:
             try:
                 item = next(it)
             except StopIteration:
+                lost_channels()
                 return
             except DAMAGE_ERRORS as exc:
+                lost_channels()
                 offset = f.tell()
                 report.truncated = True
                 report.damage = _error_text(exc)
