@@ -12,15 +12,15 @@ instead (``MALLOC_MMAP_THRESHOLD_=131072``) gave 667 MB but made the job 15 % sl
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 _TRIM: list[Callable[[int], int] | None] = []
 _MALLOPT: list[Callable[[int, int], int] | None] = []
-_KEPT: list[bool] = []
 # glibc's mallopt parameters (malloc.h) and the environment variables that set them at start-up.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 _MALLOC_ENV = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_", "MALLOC_MMAP_MAX_")
@@ -43,29 +43,35 @@ def _malloc_trim() -> Callable[[int], int] | None:
     return _TRIM[0]
 
 
-def keep_freed_memory() -> bool:
-    """Have glibc keep freed memory for reuse instead of handing it back to the OS after every large free.
+@contextlib.contextmanager
+def freed_memory_kept() -> Iterator[bool]:
+    """While in the block, have glibc keep freed memory for reuse instead of handing it back to the OS.
 
     By default a freed block of a few MB at the top of the heap is given back to the OS (the trim threshold
     is twice the mmap threshold, which floats), and the next batch's array of that size faults its pages in
     afresh: on this project's virtual machines that is a page fault per 4 kB, several microseconds each. The
-    streaming pass makes and frees such arrays in every batch. This fixes the mmap threshold at 32 MB (arrays
-    below come from the heap) and the trim threshold at 256 MB: on the 514 MB benchmark log the pass's minor
-    page faults went from 290,000 to 107,000 and its system time from 2.5 to 1.8 s, at the same peak RSS
-    (``docs/performance.md``). The stages still end with :func:`release_free_memory`, which returns the free
-    pages whatever the thresholds. Nothing is changed where the ``MALLOC_*_`` variables already set them, or
-    on other C libraries. Once per process; returns whether the setting is in force.
+    streaming pass makes and frees such arrays in every batch. In the block, the mmap threshold is fixed at
+    32 MB (arrays below come from the heap) and the trim threshold at 256 MB: on the 514 MB benchmark log the
+    pass's minor page faults went from 290,000 to 107,000 and its system time from 2.5 to 1.8 s, at the same
+    peak RSS (``docs/performance.md``). Worker processes forked in the block inherit it. On leaving, the trim
+    threshold becomes 64 MB, the largest glibc itself would set (twice its largest mmap threshold), so the
+    later stages keep less free memory resident; they also end with :func:`release_free_memory`. Nothing is
+    changed where a ``MALLOC_*_`` variable already sets these, or on other C libraries.
+
+    Yields:
+        whether the setting is in force.
     """
-    if _KEPT:
-        return _KEPT[0]
-    ok = False
+    fn = None
     if not any(name in os.environ for name in _MALLOC_ENV):
         if not _MALLOPT:
             _MALLOPT.append(_libc_function("mallopt", [ctypes.c_int, ctypes.c_int]))
         fn = _MALLOPT[0]
-        ok = fn is not None and fn(_M_MMAP_THRESHOLD, 32 << 20) == 1 and fn(_M_TRIM_THRESHOLD, 256 << 20) == 1
-    _KEPT.append(ok)
-    return ok
+    ok = fn is not None and fn(_M_MMAP_THRESHOLD, 32 << 20) == 1 and fn(_M_TRIM_THRESHOLD, 256 << 20) == 1
+    try:
+        yield ok
+    finally:
+        if ok:
+            fn(_M_TRIM_THRESHOLD, 64 << 20)
 
 
 def release_free_memory() -> bool:

@@ -25,7 +25,7 @@ from replay.io.aligned_store import AlignedWriter, StoreMeta, assemble_parts, st
 from replay.io.log import LogContents, iter_prediction_batches, plan_time_shards, read_log, require_nonempty
 from replay.io.mcap_source import ReadReport
 from replay.io.prefetch import prefetched
-from replay.memory import keep_freed_memory, release_free_memory
+from replay.memory import freed_memory_kept, release_free_memory
 from replay.model import (
     SCENARIO_LABELS, Aligned, Completeness, LaneMap, PredictionBatch, ScenarioClass, ScenarioTags, Tracks,
 )
@@ -257,11 +257,11 @@ def run_alignment(
     Returns:
         counts per predictor and scenario, and the stored tables.
     """
-    keep_freed_memory()  # each batch's arrays reuse the heap instead of faulting in new pages (replay.memory)
     work_dir = Path(tempfile.mkdtemp(prefix="uqreplay-")) if work_dir is None else work_dir
     spool_dir = work_dir / "spool"
     try:
-        return _run_alignment(path, cfg, work_dir, spool_dir, progress)
+        with freed_memory_kept():  # each batch's arrays reuse the heap instead of faulting in new pages
+            return _run_alignment(path, cfg, work_dir, spool_dir, progress)
     finally:
         shutil.rmtree(spool_dir, ignore_errors=True)
 

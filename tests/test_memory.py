@@ -37,7 +37,7 @@ def test_freed_heap_blocks_go_back_to_the_os() -> None:
 
 _REUSE = """
 import resource, numpy as np
-from replay.memory import keep_freed_memory
+from replay.memory import freed_memory_kept
 from replay import _kernels
 def faults(work):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -51,9 +51,9 @@ def batches():  # what a batch of the pass does: a few arrays of some MB, made, 
         del a
 batches()
 default = faults(batches)
-ok = keep_freed_memory()
-batches()
-kept = faults(batches)
+with freed_memory_kept() as ok:
+    batches()
+    kept = faults(batches)
 print(ok, default, kept)
 """
 
@@ -61,7 +61,7 @@ print(ok, default, kept)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="mallopt is glibc's (Linux)")
 def test_keeping_freed_memory_stops_batches_refaulting_their_pages() -> None:
     """In a fresh process: 20 rounds of four 2.6 MB arrays made, filled and freed fault in their pages again
-    and again under glibc's defaults (3,137 faults here), and not at all once keep_freed_memory is set; with a
+    and again under glibc's defaults (3,137 faults here), and not at all inside freed_memory_kept; with a
     MALLOC_ variable in the environment the setting is left alone."""
     out = subprocess.run([sys.executable, "-c", _REUSE], capture_output=True, text=True, check=True)
     ok, default, kept = out.stdout.split()

@@ -251,6 +251,23 @@ def _chunk_length(chunk: Chunk) -> int:
     return 1 + 8 + 8 + 8 + 8 + 4 + 4 + len(chunk.compression.encode()) + 8 + len(chunk.data)
 
 
+def _record_stream(f: BinaryIO, skipped: list[bool]) -> Iterator[object]:
+    """``mcap``'s record stream of ``f`` (magic checked, chunks as ``Chunk`` records, CRCs checked), which ends
+    quietly at the data section's CRC if the caller has skipped a chunk (``skipped[0]``): that CRC covers the
+    skipped chunk, so it cannot match, and ``DataEnd`` ends the data section anyway."""
+    records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
+    while True:
+        try:
+            rec = next(records)
+        except StopIteration:
+            return
+        except CRCValidationError as exc:
+            if skipped[0] and isinstance(exc.record, DataEnd):
+                return
+            raise
+        yield rec
+
+
 def _stream_messages(
     f: BinaryIO, topics: set[str] | None, on_damage: OnDamage, undefined: list[int]
 ) -> Iterator[tuple[Schema | None, Channel, Message]]:
@@ -265,24 +282,15 @@ def _stream_messages(
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     wanted: set[int] = set()
-    skipped = False
-    records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
-    while True:
-        try:
-            rec = next(records)
-        except StopIteration:
-            return
-        except CRCValidationError as exc:
-            if skipped and isinstance(exc.record, DataEnd):
-                return  # the data section's CRC covers the skipped chunk; DataEnd ends the data section
-            raise
+    skipped = [False]
+    for rec in _record_stream(f, skipped):
         if isinstance(rec, Chunk):
             offset = f.tell() - _chunk_length(rec)
             try:
                 stream, size = get_chunk_data_stream(rec, validate_crc=True)
                 found = _scan_chunk(stream.read(size), offset, wanted, -1, 1 << 64, channels, schemas, True, topics, undefined)
             except DAMAGE_ERRORS as exc:
-                skipped = True
+                skipped[0] = True
                 on_damage(offset, (rec.message_start_time, rec.message_end_time), exc)
                 continue
             for item in found:
@@ -406,18 +414,9 @@ def iter_all_records_for_copy(path: Path, on_damage: OnDamage | None = None) -> 
     there and skipped, and the records after it are read (the data section's CRC, which then cannot match, is
     not reported again). Damage to the frame (a truncated file) raises."""
     check_mcap_file(path)
-    skipped = False
+    skipped = [False]
     with path.open("rb") as f:
-        records = StreamReader(f, emit_chunks=True, validate_crcs=True, skip_magic=False).records
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                return
-            except CRCValidationError as exc:
-                if skipped and isinstance(exc.record, DataEnd):
-                    return
-                raise
+        for rec in _record_stream(f, skipped):
             if not isinstance(rec, Chunk):
                 yield rec
                 continue
@@ -426,7 +425,7 @@ def iter_all_records_for_copy(path: Path, on_damage: OnDamage | None = None) -> 
             except DAMAGE_ERRORS as exc:
                 if on_damage is None:
                     raise
-                skipped = True
+                skipped[0] = True
                 on_damage(f.tell() - _chunk_length(rec), (rec.message_start_time, rec.message_end_time), exc)
                 continue
             yield from inner
