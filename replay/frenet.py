@@ -172,13 +172,16 @@ def _segmented_arc(
     if length.size == 0:
         return s_start, total
     widest = int(counts.max())
-    if r * widest <= 4 * length.size + 1_000_000:
+    used = np.flatnonzero(counts)  # most rows of a batch's table are empty (instances on lane routes)
+    if used.size * widest <= 4 * length.size + 1_000_000:
+        row = np.empty(r, np.int64)
+        row[used] = np.arange(used.size)
         pos = np.arange(length.size) - first[route]
-        grid = np.zeros((r, widest))
-        grid[route, pos] = length
+        grid = np.zeros((used.size, widest))
+        grid[row[route], pos] = length
         cum = np.cumsum(grid, axis=1)
-        s_start[:] = np.where(pos > 0, cum[route, np.maximum(pos - 1, 0)], 0.0)
-        total[:] = cum[:, -1]
+        s_start[:] = np.where(pos > 0, cum[row[route], np.maximum(pos - 1, 0)], 0.0)
+        total[used] = cum[:, -1]
     else:  # one very long route among many short ones: a loop over routes keeps memory linear
         for i in np.flatnonzero(counts):
             c = np.cumsum(length[first[i] : first[i] + counts[i]])
