@@ -301,7 +301,7 @@ def _route_ok(seg: _Segments, route: NDArrayInt) -> NDArrayBool:
     return np.take(has, np.where(ok, route + 1, 0)) & ok
 
 
-def _finite_xy(xy: NDArrayFloat) -> NDArrayBool:
+def finite_xy(xy: NDArrayFloat) -> NDArrayBool:
     """(...) True where both coordinates of (..., 2) points are finite (no reduction over the short axis, which
     numpy does several times slower)."""
     return np.isfinite(xy[..., 0]) & np.isfinite(xy[..., 1])
@@ -527,7 +527,7 @@ def _project_brute(
     """
     p = pts.shape[0]
     out = np.full((p, 2), np.nan)
-    ok = _route_ok(seg, route) & _finite_xy(pts)
+    ok = _route_ok(seg, route) & finite_xy(pts)
     idx = np.flatnonzero(ok)
     if idx.size == 0:
         return out
@@ -551,7 +551,7 @@ def _to_xy_core(seg: _Segments, route: NDArrayInt, sd: NDArrayFloat) -> NDArrayF
     """Inverse of :func:`_project_core`: (P, 2) (s, d) on route ``route`` (P,) → (P, 2) xy."""
     p = sd.shape[0]
     out = np.full((p, 2), np.nan)
-    ok = _route_ok(seg, route) & _finite_xy(sd)
+    ok = _route_ok(seg, route) & finite_xy(sd)
     idx = np.flatnonzero(ok)
     if idx.size == 0:
         return out
@@ -1595,7 +1595,7 @@ def _project_core(
         return _project_compiled(seg, route, pts, lo, hi, hint)
     if hint is None:
         return _project_brute(seg, route, pts, lo, hi)
-    ok = _route_ok(seg, route) & _finite_xy(pts)
+    ok = _route_ok(seg, route) & finite_xy(pts)
     with np.errstate(invalid="ignore"):
         width = hi - lo
         fast = ok & np.isfinite(hint) & np.isfinite(width) & (width >= 0)
@@ -2266,7 +2266,7 @@ class _MapGeometry:
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt]:
         """:meth:`nearest_on_lane` by the compiled dense search (the same arithmetic and tie rule)."""
         s0 = int(self.seg_off[lane])
-        ii = np.flatnonzero(_finite_xy(pts))
+        ii = np.flatnonzero(finite_xy(pts))
         if ii.size == 0:
             return dist, foot_s, segi
         q = pts if ii.size == pts.shape[0] else pts[ii]
@@ -2294,7 +2294,7 @@ class _MapGeometry:
         nseg = a.shape[0]
         r0, r1 = int(self.run_off[lane]), int(self.run_off[lane + 1])
         cx, cy, e1x, e1y, hl, hw = self.run_box[:, r0:r1]
-        idx = np.flatnonzero(_finite_xy(pts))
+        idx = np.flatnonzero(finite_xy(pts))
         ax_, ay_, ux_, uy_ = a[:, 0], a[:, 1], u[:, 0], u[:, 1]
         for c0 in range(0, idx.size, _WALK_CHUNK):
             ii = idx[c0 : c0 + _WALK_CHUNK]
@@ -2526,7 +2526,7 @@ def _choose_successor(
     n = successors.shape[0]
     # Only the points that count are measured (the same numbers land in the same places of the sum).
     nonempty = bool(np.all(geo.seg_off[successors + 1] > geo.seg_off[successors]))
-    use = (ahead_m >= 0.0) & _finite_xy(guide) & nonempty
+    use = (ahead_m >= 0.0) & finite_xy(guide) & nonempty
     sel = np.flatnonzero(use.reshape(-1))
     dist = np.zeros((n, g * t))
     if _kernels.enabled():  # all branches in one compiled pass
@@ -2711,7 +2711,7 @@ def select_routes(
     start_lane, foot_s = _match_start_lanes(geo, start, heading, guide, max_heading_diff_rad, max_lane_distance_m)
     arc = _arc_and_windows(guide, start, None)[0]
     # The largest arc of a finite guide point (NaN arcs ignored), at least 0: nanmax's result, without its copy.
-    need = np.nan_to_num(np.max(np.where(_finite_xy(guide) & ~np.isnan(arc), arc, -np.inf), axis=1, initial=0.0))
+    need = np.nan_to_num(np.max(np.where(finite_xy(guide) & ~np.isnan(arc), arc, -np.inf), axis=1, initial=0.0))
     need = need + length_margin_m
 
     matched = start_lane >= 0

@@ -133,12 +133,8 @@ def align_batch(
         err_sd_m=fr.err_sd_m,
         route_id=fr.route_id,
     )
-    no_start = ~_finite_rows(obs.start_xy_m) & (obs.completeness != Completeness.NO_FUTURE) & ~nonfinite
+    no_start = ~frenet.finite_xy(obs.start_xy_m) & (obs.completeness != Completeness.NO_FUTURE) & ~nonfinite
     return aligned, nonfinite, no_start
-
-
-def _finite_rows(xy: np.ndarray) -> np.ndarray:
-    return np.isfinite(xy[:, 0]) & np.isfinite(xy[:, 1])
 
 
 def _tracks_for(batch: PredictionBatch, contents: LogContents, max_gap_s: float) -> Tracks:

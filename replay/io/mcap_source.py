@@ -30,7 +30,7 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, DataEnd, Message, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Message, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
 
@@ -176,6 +176,31 @@ def _scan_chunk(
     return out
 
 
+def _wanted_ids(summary: Summary, topics: set[str] | None) -> set[int] | None:
+    """The summary's channel ids of ``topics`` (None: every channel)."""
+    return None if topics is None else {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+
+
+def _may_hold(ci: ChunkIndex, wanted: set[int] | None) -> bool:
+    """Whether the chunk may hold messages of ``wanted`` channels, by its message index offsets."""
+    return wanted is None or not ci.message_index_offsets or not wanted.isdisjoint(ci.message_index_offsets)
+
+
+def _indexed_chunk(
+    f: BinaryIO, summary: Summary, ci: ChunkIndex, wanted: set[int] | None, lo: int, hi: int, on_damage: OnDamage | None
+) -> list[tuple[int, int, tuple[Schema | None, Channel, Message]]]:
+    """:func:`_scan_chunk` of the chunk ``ci`` points at; if it is damaged, it raises without ``on_damage``, else
+    it is reported there and has no messages."""
+    offset = ci.chunk_start_offset
+    try:
+        return _scan_chunk(_chunk_records(f, offset), offset, wanted, lo, hi, summary.channels, summary.schemas)
+    except DAMAGE_ERRORS as exc:
+        if on_damage is None:
+            raise
+        on_damage(offset, (ci.message_start_time, ci.message_end_time), exc)
+        return []
+
+
 def _indexed_messages(
     f: BinaryIO,
     summary: Summary,
@@ -193,21 +218,20 @@ def _indexed_messages(
     compression or its records) raises when it is reached, after every message ordered before it, as the
     library does; with ``on_damage``, it is reported there instead and skipped whole, and the chunks after it
     are read: the chunk index says where each starts."""
-    wanted = None if topics is None else {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+    wanted = _wanted_ids(summary, topics)
     heap: list[tuple] = []
     for i, ci in enumerate(summary.chunk_indexes):
         if start is not None and ci.message_end_time < start:
             continue
         if end is not None and ci.message_start_time >= end:
             continue
-        if wanted is not None and ci.message_index_offsets and wanted.isdisjoint(ci.message_index_offsets):
+        if not _may_hold(ci, wanted):
             continue
         heap.append((ci.message_start_time, ci.chunk_start_offset, -1, i, None))
     heapq.heapify(heap)
     chunk_indexes = summary.chunk_indexes
     lo = -1 if start is None else start
     hi = 1 << 64 if end is None else end
-    channels, schemas = summary.channels, summary.schemas
     while heap:
         item = heapq.heappop(heap)
         if item[2] >= 0:
@@ -215,14 +239,7 @@ def _indexed_messages(
             continue
         ci = chunk_indexes[item[3]]
         offset = ci.chunk_start_offset
-        try:
-            found = _scan_chunk(_chunk_records(f, offset), offset, wanted, lo, hi, channels, schemas)
-        except DAMAGE_ERRORS as exc:
-            if on_damage is None:
-                raise
-            on_damage(offset, (ci.message_start_time, ci.message_end_time), exc)
-            continue
-        for log_time, index, msg in found:
+        for log_time, index, msg in _indexed_chunk(f, summary, ci, wanted, lo, hi, on_damage):
             heapq.heappush(heap, (log_time, offset, index, 0, msg))
 
 
@@ -232,18 +249,11 @@ def _file_order_messages(
     """The messages of ``topics`` chunk by chunk in file order (what the non-seeking reader yields, with one
     chunk in memory at a time), through the chunk index: a damaged chunk is reported to ``on_damage`` and
     skipped, and the chunks after it are read."""
-    wanted = None if topics is None else {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+    wanted = _wanted_ids(summary, topics)
     for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-        if wanted is not None and ci.message_index_offsets and wanted.isdisjoint(ci.message_index_offsets):
-            continue
-        offset = ci.chunk_start_offset
-        try:
-            found = _scan_chunk(_chunk_records(f, offset), offset, wanted, -1, 1 << 64, summary.channels, summary.schemas)
-        except DAMAGE_ERRORS as exc:
-            on_damage(offset, (ci.message_start_time, ci.message_end_time), exc)
-            continue
-        for item in found:
-            yield item[2]
+        if _may_hold(ci, wanted):
+            for item in _indexed_chunk(f, summary, ci, wanted, -1, 1 << 64, on_damage):
+                yield item[2]
 
 
 def _chunk_length(chunk: Chunk) -> int:
@@ -366,7 +376,7 @@ def iter_messages(
             if undefined[0]:
                 report.warn(
                     f"{path}: skipped {undefined[0]} messages on channels that no record defines (their channel "
-                    "record was in a damaged chunk)"
+                    "record was in a damaged chunk, or the file is not valid MCAP)"
                 )
 
         read_here = 0  # messages of the named topics
