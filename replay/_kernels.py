@@ -49,6 +49,9 @@ _RUN = 8
 # next _CAP_FAR segments at once, then the next _CAP_NEAR, before it evaluates them one by one.
 _CAP_NEAR = 4
 _CAP_FAR = 16
+# Largest step of the hint, metres, between consecutive points that the projection takes for the same path (it
+# then starts its search at the previous foot moved on by that step); any value gives the same results.
+_PATH_STEP_M = 5.0
 
 
 def enabled() -> bool:
@@ -316,7 +319,12 @@ def _project_in_window(  # noqa: PLR0913
     The window is ``frenet._window_segments``' (the same float64 bounds on the global s axis); distances are
     ``_segment_geometry``'s float64 squared distances; ties go to the lower index. The search:
 
-    1. The hint's segment j (the last starting at or before the hint) and its two neighbours, densely.
+    1. A start segment j and its two neighbours, densely. j is the last segment starting at or before the hint,
+       or, for the next point of the same path (the same route, a hint at most :data:`_PATH_STEP_M` ahead of the
+       previous point's), at or before the previous foot moved on by the hint's step: the hint is the travelled
+       arc, and a foot that lags it (lateral motion) lags it alike at the next step, so the block starts on the
+       foot and the walks below have nothing to evaluate near it (62 to 55 ns per point on the simulated
+       drives). The start changes how much is searched, never the result.
     2. The route's extrapolated first and last segments, if in the window (they are rays: no circle holds them).
     3. Outwards from the block: the next :data:`_CAP_FAR` segments are skipped at once when their capsule
        (``caps[:, 6:]``, see :func:`_run_capsules`) is farther than the best so far by more than a margin far
@@ -339,6 +347,9 @@ def _project_in_window(  # noqa: PLR0913
     margin = band / 8
     prev_r = -1
     prev_j = 0
+    prev_h = np.inf  # the previous point's hint, foot s and nearest segment (same route: maybe the same path)
+    prev_s = 0.0
+    prev_k = 0
     for p in range(n):
         x = q[p, 0]
         y = q[p, 1]
@@ -366,8 +377,14 @@ def _project_in_window(  # noqa: PLR0913
         h = hint[p]
         fast = by_value and np.isfinite(h)
         if fast:
-            g = prev_j + 1 if r == prev_r else (f + last + 1) >> 1
-            j = min(max(_search_from(s_start, f, last + 1, h, True, g) - 1, f), last)
+            v = h
+            g = (f + last + 1) >> 1
+            if r == prev_r:
+                g = prev_j + 1
+                if h >= prev_h and h - prev_h <= _PATH_STEP_M:  # the next point of a path, most likely
+                    v = prev_s + (h - prev_h)
+                    g = prev_k
+            j = min(max(_search_from(s_start, f, last + 1, v, True, g) - 1, f), last)
             fast = table[j, 7] >= x_lo and table[j, 6] <= x_hi
         if not fast:  # the window's first and last segment by search, as frenet._window_segments finds them
             lo = _search(g_hi, f, last + 1, x_lo, False)
@@ -452,6 +469,9 @@ def _project_in_window(  # noqa: PLR0913
         d2 = cr * cr + e * e
         out[p, 0] = s_start[k] + tc
         out[p, 1] = np.copysign(np.sqrt(d2), cr) if tc != t else cr
+        prev_h = h
+        prev_s = s_start[k] + tc
+        prev_k = k
 
 
 def project_points_in_window(

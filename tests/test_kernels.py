@@ -93,6 +93,43 @@ def test_compiled_equals_brute_force_dense_float64() -> None:
 
 
 @needs_numba
+@pytest.mark.parametrize("seed", [5, 6])
+def test_path_points_started_at_the_previous_foot_equal_brute_force(seed: int) -> None:
+    """Consecutive points of a path start their search at the previous point's foot moved on by the hint's step
+    (``_PATH_STEP_M``): on the adversarial routes (coincident ring laps, a hairpin whose legs are 4 m apart,
+    sharp corners, a 1 cm segment), with the pipeline's own windows and hints, and with paths that cross from one
+    hairpin leg to the other (the foot jumps), that start changes nothing. Every point is what it is when the
+    points come in reverse order (the hints then fall, so no point starts at a previous foot), bit for bit, and
+    the brute force's dense float64 search (which computes d by its own expression: to 1e-12 m)."""
+    routes = _test_routes()
+    b = _test_paths(routes, 400, seed)
+    hairpin = 2
+    rows = np.flatnonzero(b["route"] == hairpin)[:40]
+    across = np.linspace(0.0, 4.0, 80)  # drive across the gap between the legs, 3 m past the bend's start
+    b["paths"][rows] = np.stack([np.full(80, 57.0), 200.0 + across], axis=1) + np.linspace(0, 1, 80)[:, None] * [0.5, 0]
+    b["start"][rows] = [57.0, 199.9]
+    b["s0"][rows] = 57.0
+    seg = frenet._Segments.from_routes(routes)
+    _, lo, hi, hint = frenet._arc_and_windows(b["paths"], b["start"], b["s0"], frenet.DEFAULT_WINDOW_M,
+                                              frenet.DEFAULT_MAX_LAG_M)
+    route = np.repeat(b["route"], 80)
+    pts = b["paths"].reshape(-1, 2)
+    want = frenet._project_brute(seg, route, pts, lo.reshape(-1), hi.reshape(-1))
+    prev = _kernels.set_enabled(True)
+    try:
+        got = frenet._project_core(seg, route, pts, lo.reshape(-1), hi.reshape(-1), hint.reshape(-1))
+        rev = frenet._project_core(seg, route[::-1], pts[::-1], lo.reshape(-1)[::-1], hi.reshape(-1)[::-1],
+                                   hint.reshape(-1)[::-1])[::-1]
+    finally:
+        _kernels.set_enabled(prev)
+    np.testing.assert_array_equal(got, rev)
+    _assert_same(want, got)
+    on_leg = want[np.repeat(np.isin(np.arange(400), rows), 80), 0]
+    assert on_leg.min() < 60.0 < on_leg.max()  # the crossing paths' feet do jump from one leg to the other
+    assert np.isfinite(want).mean() > 0.9
+
+
+@needs_numba
 def test_nan_points_routes_hints_and_unbounded_windows() -> None:
     """NaN points and invalid routes give NaN; NaN hints and infinite windows search the whole route; both paths
     agree, including on a ring driven twice (exact ties between coincident laps go to the lower index)."""
