@@ -487,6 +487,7 @@ def _project_compiled(
         packed = seg.cache["packed"] = _kernels.segment_table(
             seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.g_lo, seg.g_hi, runs
         )
+    clearance = seg.cache.get("clearance")
     hint = np.full(p, np.nan) if hint is None else hint
     pts = np.ascontiguousarray(pts, np.float64)
     out = np.empty((p, 2))
@@ -495,7 +496,7 @@ def _project_compiled(
         _kernels.project_points_in_window(
             seg.ax, seg.ay, seg.ux, seg.uy, seg.clip_lo, seg.clip_hi, seg.s_start, seg.g_lo, seg.g_hi, seg.first,
             seg.stop, seg.route_len, seg.band, route[a:b], pts[a:b], lo[a:b], hi[a:b], hint[a:b], runs, out[a:b],
-            packed,
+            packed, clearance,
         )
 
     # The kernel releases the GIL: large batches run as _THREADS slices (the result does not depend on it).
@@ -1980,12 +1981,15 @@ class Route:
         lane_index: (L_r,) lane indices traversed, in order.
         lane_s_start_m: (L_r,) route s at which each lane starts; the first lane starts at or before 0 (the
             route begins inside it, ``back_m`` behind the earliest instance that uses it).
+        clearance_m: (M-1,) per segment, a lower bound on its distance to the route's segments more than four
+            away (``_kernels.polyline_clearance``), or None. It only spares the compiled projection some search.
     """
 
     xy_m: NDArrayFloat
     s_m: NDArrayFloat
     lane_index: NDArrayInt
     lane_s_start_m: NDArrayFloat
+    clearance_m: NDArrayFloat | None = None
 
     def __post_init__(self) -> None:
         m = self.xy_m.shape[0]
@@ -1999,8 +2003,12 @@ class Route:
                 f"Route.lane_index / lane_s_start_m: expected equal shapes (L>=1,), got "
                 f"{self.lane_index.shape} and {self.lane_s_start_m.shape}"
             )
+        if self.clearance_m is not None and self.clearance_m.shape != (m - 1,):
+            raise ValueError(f"Route.clearance_m: expected shape ({m - 1},), got {self.clearance_m.shape}")
         for f in dataclasses.fields(self):
-            getattr(self, f.name).flags.writeable = False
+            v = getattr(self, f.name)
+            if v is not None:
+                v.flags.writeable = False
 
     @property
     def length_m(self) -> float:
@@ -2065,8 +2073,22 @@ class RouteSet:
         xy = np.concatenate([*parts, path]) if parts else path
         rv = np.concatenate([np.repeat(np.arange(r), lens), r + np.repeat(own, m)]).astype(np.int64)
         seg = _Segments.from_vertices(xy, rv, r + b)
+        if any(x.clearance_m is not None for x in self.routes):
+            seg.cache["clearance"] = self._clearance(seg)
         row = np.where(uses_path, r + np.arange(b), self.route_of_instance)
         return seg, row.astype(np.int64)
+
+    def _clearance(self, seg: _Segments) -> NDArrayFloat:
+        """(S,) the lane routes' clearances in the segment table's order, -inf where unknown (path routes)."""
+        out = np.full(seg.length.shape[0], -np.inf)
+        r = len(self.routes)
+        # A route's segments are one each between its vertices (it has no zero-length segment), first in the table.
+        counts = [x.xy_m.shape[0] - 1 for x in self.routes]
+        if r and np.array_equal(seg.stop[:r] - seg.first[:r], counts):
+            out[: seg.stop[r - 1]] = np.concatenate(
+                [x.clearance_m if x.clearance_m is not None else np.full(n, -np.inf) for x, n in zip(self.routes, counts)]
+            )
+        return out
 
 
 def path_routes(start_xy_m: NDArrayFloat, path_xy_m: NDArrayFloat, start_heading_rad: NDArrayFloat) -> NDArrayFloat:
@@ -2570,11 +2592,19 @@ def _build_route(
         full_xy = np.concatenate(pieces)
         full_step = np.hypot(*np.diff(full_xy, axis=0).T)
         full_starts = np.cumsum([0] + [c.shape[0] for c in pieces[:-1]])
-        full = (full_xy, full_step, full_step > _MIN_SEGMENT_M, full_starts)
+        full_keep = full_step > _MIN_SEGMENT_M
+        # The compiled projection's clearances, once per lane sequence (the numpy path has no use for them): of
+        # the polyline of its kept vertices (a lane's first vertex repeats the last of the lane before it), whose
+        # segments are every route's, and where each vertex is in it.
+        clear = None
+        if _kernels.enabled():
+            vmask = np.concatenate([[True], full_keep])
+            clear = (_kernels.polyline_clearance(full_xy[vmask]), np.cumsum(vmask) - 1, vmask)
+        full = (full_xy, full_step, full_keep, full_starts, clear)
         if len(geo.route_xy) >= _ROUTE_CACHE_MAX:
             geo.route_xy.clear()
         geo.route_xy[key] = full
-    full_xy, full_step, full_keep, full_starts = full
+    full_xy, full_step, full_keep, full_starts, full_clear = full
     vs = geo.vertex_s[o0:o1]
     k = int(np.searchsorted(vs, cut_s, side="right"))
     k = min(max(k, 1), o1 - o0 - 1)
@@ -2611,7 +2641,19 @@ def _build_route(
     lane_s[0] = -float(cut_s)
     if kept < m + 1:
         xy, s_full = xy[keep], s_full[keep]
-    return Route(xy_m=xy, s_m=s_full, lane_index=np.asarray(lanes, np.int64).copy(), lane_s_start_m=lane_s)
+    clear = None
+    if full_clear is not None:
+        # The route's vertices past the cut are the kept polyline's from its vertex pos on, so its segment i is
+        # that polyline's segment pos - 1 + i (the first: a part of it).
+        v_clear, v_index, v_kept = full_clear
+        if not keep[1]:
+            clear = v_clear[v_index[k] :]
+        elif v_kept[k]:
+            clear = v_clear[v_index[k] - 1 :]
+        if clear is not None and clear.shape[0] != kept - 1:
+            clear = None
+    return Route(xy_m=xy, s_m=s_full, lane_index=np.asarray(lanes, np.int64).copy(), lane_s_start_m=lane_s,
+                 clearance_m=clear)
 
 
 def _build_route_uncached(

@@ -129,6 +129,95 @@ def test_path_points_started_at_the_previous_foot_equal_brute_force(seed: int) -
     assert np.isfinite(want).mean() > 0.9
 
 
+def _segment_distances(xy: np.ndarray) -> np.ndarray:
+    """(N, N) distances between the segments of a polyline, by dense sampling of one against the other (upper
+    bounds within 1e-3 of the distance) and exact end-point distances (numpy, independent of the kernel)."""
+    a, b = xy[:-1], xy[1:]
+    t = np.linspace(0.0, 1.0, 2001)
+    pts = a[:, None] + t[None, :, None] * (b - a)[:, None]  # (N, 2001, 2)
+    d = np.empty((a.shape[0], a.shape[0]))
+    for j in range(a.shape[0]):
+        ab = b[j] - a[j]
+        u = np.clip(((pts - a[j]) @ ab) / (ab @ ab), 0.0, 1.0)
+        d[:, j] = np.linalg.norm(pts - (a[j] + u[..., None] * ab), axis=2).min(axis=1)
+    return np.minimum(d, d.T)
+
+
+@needs_numba
+@pytest.mark.parametrize("name", ["straight", "hairpin", "figure_eight", "short"])
+def test_polyline_clearance_bounds_the_distance_to_far_segments(name: str) -> None:
+    """Each segment's clearance is at most its distance to every segment more than _CAP_NEAR away, and within
+    1e-3 m of the nearest (capped): 4 m on a straight line of 1 m steps (the gap from segment i to i + 5), the
+    legs' 4 m gap on a hairpin, 0 at the crossing of a figure eight, the cap where nothing is far enough."""
+    xy = {
+        "straight": np.stack([np.arange(30.0), np.zeros(30)], axis=1),
+        "hairpin": np.concatenate([np.stack([np.arange(20.0), np.zeros(20)], axis=1),
+                                   _arc(8, 2.0, -np.pi / 2, np.pi / 2, centre=(19.0, 2.0))[1:],
+                                   np.stack([np.arange(19.0, -1.0, -1.0), np.full(20, 4.0)], axis=1)[1:]]),
+        "figure_eight": np.stack([10 * np.sin(np.linspace(0, 2 * np.pi, 41)),
+                                  5 * np.sin(2 * np.linspace(0, 2 * np.pi, 41))], axis=1)[:-1],
+        "short": np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]]),
+    }[name]
+    got = _kernels.polyline_clearance(xy, cap_m=50.0)
+    n = xy.shape[0] - 1
+    dist = _segment_distances(xy)
+    far = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :]) > _kernels._CAP_NEAR
+    want = np.minimum(np.where(far, dist, np.inf).min(axis=1), 50.0)
+    assert got.shape == (n,)
+    assert np.all(got <= want + 1e-12)
+    np.testing.assert_allclose(got, want, atol=1e-3)
+    if name == "straight":
+        np.testing.assert_allclose(got, 4.0, atol=1e-7)
+    if name == "hairpin":
+        assert got.min() <= 4.0 and got[:10].max() == pytest.approx(4.0, abs=1e-7)
+    if name == "figure_eight":
+        assert got.min() == 0.0
+    if name == "short":
+        np.testing.assert_allclose(got, [50.0, 50.0], rtol=1e-8)
+
+
+@needs_numba
+def test_route_clearances_are_used_and_keep_the_search_exact() -> None:
+    """Lane routes carry their clearances into the segment table, and the compiled search that uses them equals
+    the numpy path on the roundabout map (through frenet_errors, and point by point); a too large clearance
+    (+inf) does change results, so it is in use."""
+    kw = _roundabout_batch(np.random.default_rng(9), 300)
+    prev = _kernels.set_enabled(True)  # first, on a map of its own: a map caches its lane routes
+    try:
+        got = frenet_errors(_roundabout_map(), **kw)
+        _kernels.set_enabled(False)
+        ref = frenet_errors(_roundabout_map(), **kw)
+    finally:
+        _kernels.set_enabled(prev)
+    clear = [r.clearance_m for r in got.routes.routes]
+    assert clear and all(c is not None and c.shape == (r.xy_m.shape[0] - 1,) for c, r in zip(clear, got.routes.routes))
+    assert max(float(np.max(c)) for c in clear) > 1.0
+    for name in ("pred_sd_m", "gt_sd_m"):
+        _assert_same(getattr(ref, name), getattr(got, name), name=name)
+    seg, row = got.routes._segments()
+    assert np.isfinite(seg.cache["clearance"]).sum() == sum(c.shape[0] for c in clear)
+    b, k, t = kw["pred_xy_m"].shape[:3]
+    pts = kw["pred_xy_m"].reshape(-1, 2)
+    route = np.repeat(np.repeat(row, k), t)
+    _, lo, hi, hint = frenet._arc_and_windows(kw["pred_xy_m"].reshape(b * k, t, 2), np.repeat(kw["start_xy_m"], k, 0),
+                                              np.repeat(got.s0_m, k), frenet.DEFAULT_WINDOW_M, frenet.DEFAULT_MAX_LAG_M)
+    lo, hi, hint = lo.reshape(-1), hi.reshape(-1), hint.reshape(-1)
+    prev = _kernels.set_enabled(True)
+    try:
+        exact = frenet._project_core(seg, route, pts, lo, hi, hint)
+        seg.cache["clearance"] = np.full_like(seg.cache["clearance"], np.inf)
+        wrong = frenet._project_core(seg, route, pts, lo, hi, hint)
+    finally:
+        _kernels.set_enabled(prev)
+    _kernels.set_enabled(False)
+    try:
+        numpy_path = frenet._project_core(seg, route, pts, lo, hi, hint)
+    finally:
+        _kernels.set_enabled(prev)
+    _assert_same(numpy_path, exact)
+    assert not np.allclose(exact, wrong, equal_nan=True)
+
+
 @needs_numba
 def test_nan_points_routes_hints_and_unbounded_windows() -> None:
     """NaN points and invalid routes give NaN; NaN hints and infinite windows search the whole route; both paths
