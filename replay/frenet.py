@@ -216,12 +216,21 @@ class _Segments:
     band: float
     length: NDArrayFloat  # (S,) segment length
     route: NDArrayInt  # (S,) route of each segment (non-decreasing)
-    pack: NDArrayFloat  # (S, 7) ax, ay, ux, uy, clip_lo, clip_hi, s_start: rows gathered at once
     cache: dict[str, Any] = dataclasses.field(default_factory=dict, compare=False, repr=False)  # the walker
 
     @property
     def num_routes(self) -> int:
         return int(self.first.shape[0])
+
+    @property
+    def pack(self) -> NDArrayFloat:
+        """(S, 7) ax, ay, ux, uy, clip_lo, clip_hi, s_start: rows gathered at once (numpy path; made on first use)."""
+        pack = self.cache.get("pack")
+        if pack is None:
+            pack = self.cache["pack"] = np.stack(
+                [self.ax, self.ay, self.ux, self.uy, self.clip_lo, self.clip_hi, self.s_start], axis=1
+            )
+        return pack
 
     @classmethod
     def from_vertices(cls, xy: NDArrayFloat, route_of_vertex: NDArrayInt, num_routes: int) -> _Segments:
@@ -234,8 +243,9 @@ class _Segments:
         """
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         rv = np.asarray(route_of_vertex, dtype=np.int64).reshape(-1)
-        keep = np.isfinite(xy).all(axis=1)
-        xy, rv = xy[keep], rv[keep]
+        keep = finite_xy(xy)
+        if not keep.all():
+            xy, rv = xy[keep], rv[keep]
         delta = xy[1:] - xy[:-1]
         length = np.hypot(delta[:, 0], delta[:, 1])
         valid = (rv[1:] == rv[:-1]) & (length > _MIN_SEGMENT_M)
@@ -274,7 +284,6 @@ class _Segments:
             band=band,
             length=length,
             route=route,
-            pack=np.stack([ax, ay, ux, uy, clip_lo, clip_hi, s_start], axis=1),
         )
 
     @classmethod
