@@ -73,6 +73,7 @@ elif mode == "warm":
                               np.zeros(1), np.zeros(1, np.int64), np.zeros((1, 2)), 1.0)
         if hasattr(K, "interpolate_tracks"):  # the alignment kernel (absent in older trees)
             K.interpolate_tracks(np.zeros(1, np.int64), np.array([0, 1]), np.zeros((1, 2)), np.zeros(1, np.int64), np.zeros(1, np.int64), 1)
+    import replay.cli  # noqa: F401 - and every module a measurement imports: their bytecode is written now
     extra = {}
 elif mode == "pipeline":
     import tempfile
@@ -139,6 +140,10 @@ def measure(mode: str, path: Path, numba: bool = True, workers: int = 1, spill: 
     pass (0: the default, the machine's cores up to 4). ``spill`` False writes no aligned table.
     """
     env = {**os.environ, "UQREPLAY_NUMBA": "1" if numba else "0", "UQREPLAY_BENCH_NO_SPILL": "0" if spill else "1"}
+    # As on a user's machine after the first run: the package's bytecode is cached (installed libraries have
+    # theirs). Some sandboxes set PYTHONDONTWRITEBYTECODE, and every child would then compile uqreplay's
+    # modules from source, about 0.1 s that the bare read does not pay. The warm-up child writes them.
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path), str(workers)], capture_output=True, text=True, env=env)
     if out.returncode:
         raise SystemExit(f"benchmark child {mode} failed:\n{out.stderr}")
