@@ -790,14 +790,17 @@ def _lane_dist2(x, y, k, ax, ay, ux, uy, length, ray):  # noqa: ANN001, ANN202
 
 
 @_jit
-def _distance_to_lanes(ax, ay, ux, uy, length, run_cx, run_cy, run_r, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
+def _distance_to_lanes(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
     """Distance from each point to its lane's centerline (``_MapGeometry.nearest_on_lane``'s compiled dense
     search: clipped at the lane's start, and at its end unless ``extend_end``; NaN for a non-finite point).
 
-    The minimum squared distance is the dense search's, found from the previous point's nearest segment (a
-    path's points move along the lane) and outwards in runs of :data:`_RUN` segments, a run being skipped when
-    its bounding circle (:func:`_run_circles` of the map's segments) is farther than the best so far by more
-    than a margin far above rounding. An extended last segment is a ray: evaluated on its own."""
+    The minimum squared distance is the dense search's, found as :func:`_project_in_window` finds it: the
+    previous point's nearest segment (a path's points move along the lane) and its neighbours, and the lane's
+    last segment (a ray when extended: no capsule holds it); then, where the best segment's clearance within
+    its lane (``clear``, -inf where unknown) exceeds twice the best distance, only the :data:`_CAP_NEAR`
+    segments on each side; else outwards in runs of :data:`_CAP_FAR`, then :data:`_CAP_NEAR` segments, a run
+    being skipped when its capsule (``caps``: :func:`run_capsules` of the map's segments, the two runs of a
+    segment in one row) is farther than the best by more than a margin far above rounding."""
     prev_i = -1
     prev_k = 0
     for p in range(qx.shape[0]):
@@ -811,37 +814,102 @@ def _distance_to_lanes(ax, ay, ux, uy, length, run_cx, run_cy, run_r, seg_off, l
             continue
         last = s1 - 1
         j = min(max(prev_k, s0), last) if i == prev_i else s0
+        a = max(s0, j - 1)
+        b = min(last, j + 1)
         best = np.inf
         best_k = j
-        for k in (j, last):
+        for k in range(a, b + 1):
             d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, extend_end and k == last)
             if d2 < best:
                 best = d2
                 best_k = k
+        if last > b:
+            d2 = _lane_dist2(x, y, last, ax, ay, ux, uy, length, extend_end)
+            if d2 < best:
+                best = d2
+                best_k = last
         best_r = np.sqrt(best)
         tol = _PRUNE_ABS_M + _PRUNE_REL * (abs(x) + abs(y))
-        for direction in (1, -1):
-            k = j + direction
-            while s0 <= k <= last:
-                c = k if direction > 0 else max(k - _RUN + 1, 0)
-                reach = best_r + run_r[c] + tol
-                dx = x - run_cx[c]
-                dy = y - run_cy[c]
-                if dx * dx + dy * dy > reach * reach:
-                    k += direction * _RUN
-                    continue
-                for _ in range(_RUN):
-                    if k < s0 or k > last:
-                        break
+        bj = best_k
+        if bj != last and bj < clear.shape[0] and clear[bj] > 2.0 * (best_r + tol):
+            k = b + 1  # bj + 1 .. bj + _CAP_NEAR past the block: one capsule from b + 1 holds them
+            e = min(bj + _CAP_NEAR, last)
+            if k <= e and not _beyond(x, y, caps, 0, k, best_r + tol):
+                while k <= e:
                     d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, extend_end and k == last)
                     if d2 < best:
                         best = d2
                         best_k = k
                         best_r = np.sqrt(d2)
-                    k += direction
+                    k += 1
+            k = a - 1  # bj - _CAP_NEAR .. a - 1: one capsule ending at a - 1
+            e = max(bj - _CAP_NEAR, s0)
+            if k >= e and not _beyond(x, y, caps, 0, max(k - _CAP_NEAR + 1, 0), best_r + tol):
+                while k >= e:
+                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, False)
+                    if d2 < best:
+                        best = d2
+                        best_k = k
+                        best_r = np.sqrt(d2)
+                    k -= 1
+        else:
+            k = b + 1
+            while k <= last:
+                if _beyond(x, y, caps, 6, k, best_r + tol):
+                    k += _CAP_FAR
+                    continue
+                if _beyond(x, y, caps, 0, k, best_r + tol):
+                    k += _CAP_NEAR
+                    continue
+                e = min(k + _CAP_NEAR - 1, last)
+                while k <= e:
+                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, extend_end and k == last)
+                    if d2 < best:
+                        best = d2
+                        best_k = k
+                        best_r = np.sqrt(d2)
+                    k += 1
+            k = a - 1
+            while k >= s0:
+                # The run c .. c + n - 1 holds c .. k (c is cut at the map's first segment).
+                if _beyond(x, y, caps, 6, max(k - _CAP_FAR + 1, 0), best_r + tol):
+                    k -= _CAP_FAR
+                    continue
+                if _beyond(x, y, caps, 0, max(k - _CAP_NEAR + 1, 0), best_r + tol):
+                    k -= _CAP_NEAR
+                    continue
+                e = max(k - _CAP_NEAR + 1, s0)
+                while k >= e:
+                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, False)
+                    if d2 < best:
+                        best = d2
+                        best_k = k
+                        best_r = np.sqrt(d2)
+                    k -= 1
         prev_i = i
         prev_k = best_k
         out[p] = np.sqrt(best)
+
+
+def lane_search(seg_a: NDArrayFloat, seg_u: NDArrayFloat, seg_len: NDArrayFloat, seg_off: NDArrayInt) -> tuple:
+    """What :func:`distance_to_lanes` needs of a map beyond its segments (compute once per map): the capsules of
+    every segment's runs of :data:`_CAP_NEAR` and :data:`_CAP_FAR` segments, (S, 12), every segment's
+    :func:`polyline_clearance` within its lane, (S,), and the segments' coordinates as the kernel takes them."""
+    f64 = np.float64
+    ax, ay = np.ascontiguousarray(seg_a[:, 0], f64), np.ascontiguousarray(seg_a[:, 1], f64)
+    ux, uy = np.ascontiguousarray(seg_u[:, 0], f64), np.ascontiguousarray(seg_u[:, 1], f64)
+    length = np.ascontiguousarray(seg_len, f64)
+    caps = np.ascontiguousarray(
+        np.concatenate([run_capsules(ax, ay, ux, uy, length, _CAP_NEAR), run_capsules(ax, ay, ux, uy, length, _CAP_FAR)], axis=1)
+    )
+    clear = np.full(ax.shape[0], -np.inf)
+    off = np.asarray(seg_off, np.int64)
+    for i in range(off.shape[0] - 1):  # a loop over lanes
+        s0, s1 = int(off[i]), int(off[i + 1])
+        if s1 > s0:  # the lane's vertices: its segments' starts, then its last segment's end
+            end = [[ax[s1 - 1] + length[s1 - 1] * ux[s1 - 1], ay[s1 - 1] + length[s1 - 1] * uy[s1 - 1]]]
+            clear[s0:s1] = polyline_clearance(np.concatenate([np.stack([ax[s0:s1], ay[s0:s1]], axis=1), end]))
+    return caps, clear, (ax, ay, ux, uy, length)
 
 
 def distance_to_lanes(
@@ -852,7 +920,7 @@ def distance_to_lanes(
     lane: NDArrayInt,
     pts: NDArrayFloat,
     extend_end: bool,
-    runs: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat] | None = None,
+    search: tuple | None = None,
 ) -> NDArrayFloat:
     """Distance from each of P points to the centerline of its own lane, in one compiled pass.
 
@@ -865,19 +933,16 @@ def distance_to_lanes(
         lane: (P,) lane index of each point.
         pts: (P, 2) points.
         extend_end: extend each lane's last segment along its tangent.
-        runs: :func:`run_circles` of the map's segments (computed here if None; callers cache it per map).
+        search: :func:`lane_search` of the map (computed here if None; callers cache it per map).
 
     Returns:
         (P,) distance; NaN for a non-finite point or a lane without segments.
     """
     f64 = np.float64
     out = np.empty(pts.shape[0])
-    ax, ay = np.ascontiguousarray(seg_a[:, 0], f64), np.ascontiguousarray(seg_a[:, 1], f64)
-    ux, uy = np.ascontiguousarray(seg_u[:, 0], f64), np.ascontiguousarray(seg_u[:, 1], f64)
-    length = np.ascontiguousarray(seg_len, f64)
-    cx, cy, r = run_circles(ax, ay, ux, uy, length) if runs is None else runs
+    caps, clear, (ax, ay, ux, uy, length) = lane_search(seg_a, seg_u, seg_len, seg_off) if search is None else search
     _distance_to_lanes(
-        ax, ay, ux, uy, length, cx, cy, r,
+        ax, ay, ux, uy, length, caps, clear,
         np.ascontiguousarray(seg_off, np.int64), np.ascontiguousarray(lane, np.int64),
         np.ascontiguousarray(pts[:, 0], f64), np.ascontiguousarray(pts[:, 1], f64), bool(extend_end), out,
     )

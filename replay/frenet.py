@@ -2244,6 +2244,13 @@ class _MapGeometry:
             )
         return runs
 
+    def lane_search(self) -> tuple:
+        """:func:`replay._kernels.lane_search` of the map (compiled path; computed once per map)."""
+        search = self.kernel_cache.get("lane_search")
+        if search is None:
+            search = self.kernel_cache["lane_search"] = _kernels.lane_search(self.seg_a, self.seg_u, self.seg_len, self.seg_off)
+        return search
+
     def nearest_on_lane(
         self, lane: int, pts: NDArrayFloat, extend_end: bool = False
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt]:
@@ -2411,7 +2418,8 @@ def _guide_score(geo: _MapGeometry, lane: int | NDArrayInt, guide: NDArrayFloat)
         dist, _, _ = geo.nearest_on_lane(int(lane), guide.reshape(-1, 2), extend_end=True)
     elif _kernels.enabled():
         dist = _kernels.distance_to_lanes(
-            geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, np.repeat(lane, t), guide.reshape(-1, 2), True, geo.runs()
+            geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, np.repeat(lane, t), guide.reshape(-1, 2), True,
+            geo.lane_search(),
         )
     else:
         dist = np.empty(g * t)
@@ -2563,7 +2571,7 @@ def _choose_successor(
     if _kernels.enabled():  # all branches in one compiled pass
         dist[:, sel] = _kernels.distance_to_lanes(
             geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, np.repeat(successors, sel.size), np.tile(flat[sel], (n, 1)),
-            True, geo.runs(),
+            True, geo.lane_search(),
         ).reshape(n, sel.size)
     else:
         for k, c in enumerate(successors):

@@ -365,7 +365,8 @@ def test_search_from_gallops_to_searchsorted() -> None:
 
 @needs_numba
 def test_distance_to_lanes_equals_nearest_on_lane() -> None:
-    """The pruned multi-lane distance (guide scores, forks) equals the dense per-lane search, bitwise, NaN too."""
+    """The pruned multi-lane distance (guide scores, forks) equals the dense per-lane search, bitwise, NaN too;
+    with the lanes' capsules and clearances (a wrong clearance would show)."""
     m = _roundabout_map()
     geo = frenet._map_geometry(m)
     rng = np.random.default_rng(4)
@@ -384,6 +385,12 @@ def test_distance_to_lanes_equals_nearest_on_lane() -> None:
             _kernels.set_enabled(prev)
         got = _kernels.distance_to_lanes(geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, lane, pts, extend)
         _bitwise(want, got, name=f"extend_end {extend}")
+    # The lanes' clearances are in use: too large ones (+inf) skip segments that are nearer.
+    caps, clear, coords = _kernels.lane_search(geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off)
+    assert np.isfinite(clear).all() and clear.max() > 1.0
+    wrong = _kernels.distance_to_lanes(geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, lane, pts, True,
+                                       (caps, np.full_like(clear, np.inf), coords))
+    assert not np.allclose(wrong, got, equal_nan=True)
 
 
 # ----------------------------------------------------------------------------------------------------------
