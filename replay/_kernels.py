@@ -951,13 +951,14 @@ def distance_to_lanes(
 
 @_jit
 def _path_arc_windows(  # noqa: PLR0913
-    path, start, s0, window, max_lag, with_windows, out_arc, out_lo, out_hi, out_hint, whole  # noqa: ANN001
+    path, start, s0, window, max_lag, with_windows, with_arc, out_arc, out_lo, out_hi, out_hint, whole  # noqa: ANN001
 ):
     """Travelled arc (and windows) of (N, T) paths whose points and start are all finite; ``whole`` marks them.
 
     ``frenet._arc_from_start``'s fast path (sqrt(dx*dx + dy*dy) per step, a running sum from the start) and
-    ``frenet._path_windows``' arithmetic, in the same order: bitwise the same numbers. Rows with a NaN
-    point or start are left for the numpy code (``whole`` False)."""
+    ``frenet._path_windows``' arithmetic, in the same order: bitwise the same numbers, in one pass over each
+    path (the arc is written only ``with_arc``). Rows with a NaN point or start are left for the numpy code
+    (``whole`` False)."""
     n, t = path.shape[0], path.shape[1]
     for i in range(n):
         ok = np.isfinite(start[i, 0]) and np.isfinite(start[i, 1])
@@ -968,20 +969,20 @@ def _path_arc_windows(  # noqa: PLR0913
         whole[i] = ok
         if not ok:
             continue
-        dx = path[i, 0, 0] - start[i, 0]
-        dy = path[i, 0, 1] - start[i, 1]
-        acc = np.sqrt(dx * dx + dy * dy)
-        out_arc[i, 0] = acc
-        for j in range(1, t):
-            dx = path[i, j, 0] - path[i, j - 1, 0]
-            dy = path[i, j, 1] - path[i, j - 1, 1]
-            acc = acc + np.sqrt(dx * dx + dy * dy)
-            out_arc[i, j] = acc
-        if with_windows:
-            for j in range(t):
-                a = out_arc[i, j]
-                h = s0[i] + a
-                lag = max_lag if (a > max_lag or max_lag != max_lag) else a  # np.minimum: NaN propagates
+        px = start[i, 0]
+        py = start[i, 1]
+        acc = 0.0
+        for j in range(t):
+            dx = path[i, j, 0] - px
+            dy = path[i, j, 1] - py
+            acc = np.sqrt(dx * dx + dy * dy) if j == 0 else acc + np.sqrt(dx * dx + dy * dy)
+            px = path[i, j, 0]
+            py = path[i, j, 1]
+            if with_arc:
+                out_arc[i, j] = acc
+            if with_windows:
+                h = s0[i] + acc
+                lag = max_lag if (acc > max_lag or max_lag != max_lag) else acc  # np.minimum: NaN propagates
                 out_hint[i, j] = h
                 out_lo[i, j] = h - lag - window
                 out_hi[i, j] = h + window
@@ -993,7 +994,8 @@ def path_arc_windows(
     s0_m: NDArrayFloat | None = None,
     window_m: float = 0.0,
     max_lag_m: float = 0.0,
-) -> tuple[NDArrayFloat, NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None, np.ndarray]:
+    with_arc: bool = True,
+) -> tuple[NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None, np.ndarray]:
     """Arc length from the start along (N, T, 2) paths, and with ``s0_m`` the windows of a windowed search.
 
     Only rows whose start and points are all finite are computed (``whole``); the others are garbage, for the
@@ -1005,26 +1007,29 @@ def path_arc_windows(
         s0_m: (N,) route s of the starts (None: no windows).
         window_m: search slack.
         max_lag_m: largest lag of the foot behind the travelled arc.
+        with_arc: also return the arc (else None: a fourth less to write when only the windows are used).
 
     Returns:
-        (N, T) arc; (N, T) lo, hi and hint (``s0 + arc``), None without ``s0_m``; (N,) bool whole.
+        (N, T) arc (None without ``with_arc``); (N, T) lo, hi and hint (``s0 + arc``), None without ``s0_m``;
+        (N,) bool whole.
     """
     path = np.ascontiguousarray(path_xy_m, np.float64)
     n, t = path.shape[:2]
     start = np.ascontiguousarray(np.asarray(start_xy_m, np.float64).reshape(n, 2))
-    arc = np.empty((n, t))
     with_windows = s0_m is not None
+    with_arc = bool(with_arc) or not with_windows
+    arc = np.empty((n, t) if with_arc else (0, 0))
     shape = (n, t) if with_windows else (0, 0)
     lo, hi, hint = np.empty(shape), np.empty(shape), np.empty(shape)
     whole = np.empty(n, dtype=np.bool_)
     s0 = np.ascontiguousarray(s0_m, np.float64) if with_windows else np.zeros(n)
     _path_arc_windows(
         path, start, s0,
-        float(window_m), float(max_lag_m), with_windows, arc, lo, hi, hint, whole,
+        float(window_m), float(max_lag_m), with_windows, with_arc, arc, lo, hi, hint, whole,
     )
     if not with_windows:
         return arc, None, None, None, whole
-    return arc, lo, hi, hint, whole
+    return (arc if with_arc else None), lo, hi, hint, whole
 
 
 @_jit

@@ -1704,23 +1704,27 @@ def _arc_and_windows(
     s0_m: NDArrayFloat | None,
     window_m: float = 0.0,
     max_lag_m: float = 0.0,
-) -> tuple[NDArrayFloat, NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None]:
+    with_arc: bool = True,
+) -> tuple[NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None, NDArrayFloat | None]:
     """:func:`_arc_from_start` and, given ``s0_m``, :func:`_path_windows` and the hints ``s0 + arc``.
 
     With the compiled kernels, rows whose start and points are all finite (the usual case) are computed in one
     compiled pass (bitwise the same numbers); the rest, and the numpy path, by the numpy functions.
 
     Returns:
-        (N, T) arc; (N, T) lo, hi and hint (None without ``s0_m``).
+        (N, T) arc (with the kernels and ``s0_m``, None unless ``with_arc``); (N, T) lo, hi and hint (None
+        without ``s0_m``).
     """
     if _kernels.enabled() and start_xy_m is not None:
-        arc, lo, hi, hint, whole = _kernels.path_arc_windows(path_xy_m, start_xy_m, s0_m, window_m, max_lag_m)
+        arc, lo, hi, hint, whole = _kernels.path_arc_windows(path_xy_m, start_xy_m, s0_m, window_m, max_lag_m, with_arc)
         if not whole.all():
             bad = np.flatnonzero(~whole)
-            arc[bad] = _arc_from_start(np.asarray(path_xy_m)[bad], np.asarray(start_xy_m)[bad])
+            arc_bad = _arc_from_start(np.asarray(path_xy_m)[bad], np.asarray(start_xy_m)[bad])
+            if arc is not None:
+                arc[bad] = arc_bad
             if s0_m is not None:
-                lo[bad], hi[bad] = _path_windows(arc[bad], s0_m[bad], window_m, max_lag_m)
-                hint[bad] = s0_m[bad][:, None] + arc[bad]
+                lo[bad], hi[bad] = _path_windows(arc_bad, s0_m[bad], window_m, max_lag_m)
+                hint[bad] = s0_m[bad][:, None] + arc_bad
         return arc, lo, hi, hint
     arc = _arc_from_start(path_xy_m, start_xy_m)
     if s0_m is None:
@@ -1835,7 +1839,7 @@ def _project_paths_core(
 ) -> NDArrayFloat:
     """(N, T, 2) paths on routes ``route_of_path`` (N,) → (N, T, 2) (s, d); see :func:`project_path`."""
     n, t = path_xy_m.shape[:2]
-    _, lo, hi, hint = _arc_and_windows(path_xy_m, start_xy_m, s0_m, window_m, max_lag_m)
+    _, lo, hi, hint = _arc_and_windows(path_xy_m, start_xy_m, s0_m, window_m, max_lag_m, with_arc=False)
     out = _project_core(
         seg, np.repeat(route_of_path, t), path_xy_m.reshape(-1, 2), lo.reshape(-1), hi.reshape(-1), hint.reshape(-1)
     )
