@@ -10,12 +10,14 @@ What the kernel does differently: the numpy fast path proves, with precomputed p
 no other segment of a point's window is nearer than the one its walk found, because a dense search over the
 window would cost (points x segments) memory traffic. A compiled loop can search the window itself: the hint's
 segment and its neighbours, then outwards in runs of segments, skipping a run whose bounding capsule is farther
-than the best so far (capsules computed once per segment table). The skip keeps a margin far above float64
-rounding, so a skipped segment is provably farther and the result is exactly the dense float64 search's (lowest
-index on exact ties). No certificates are needed.
+than the best so far (capsules computed once per segment table), or, where the best segment's clearance from
+the rest of its route is more than twice the best distance, only its near neighbours. The skip keeps a margin
+far above float64 rounding, so a skipped segment is provably farther and the result is exactly the dense
+float64 search's (lowest index on exact ties). No certificates are needed.
 
 Measured on the 20 MB benchmark log (2.9M points, one thread): about 80 ns per point (170 ns with the earlier
-triangle-inequality walk), against ~400 ns per point for the numpy fast path with its certificates. Costs:
+triangle-inequality walk), against ~400 ns per point for the numpy fast path with its certificates; session 9,
+on 5.2M points captured from the pass: 44 ns. Costs:
 importing numba takes ~0.25 s and ~100 MB of resident memory (LLVM), and loading the cached kernels ~0.45 s,
 once per process; so numba is imported only when a kernel first runs. The kernels compile on first use and are cached on disk (numba's
 ``cache=True``): only the first run in a fresh environment pays the compilation (a few seconds).
