@@ -173,6 +173,36 @@ def _dist2(x, y, k, table):  # noqa: ANN001, ANN202
     return cr * cr + e * e
 
 
+@_jit_inline
+def _skip_up(x, y, caps, k, reach):  # noqa: ANN001, ANN202
+    """How many segments from k on are all farther than ``reach`` from (x, y), by the capsules of their runs
+    (``caps``' row k: the :data:`_CAP_NEAR` run, then the :data:`_CAP_FAR` one): _CAP_FAR, _CAP_NEAR or 0."""
+    if _beyond(x, y, caps, 6, k, reach):
+        return _CAP_FAR
+    if _beyond(x, y, caps, 0, k, reach):
+        return _CAP_NEAR
+    return 0
+
+
+@_jit_inline
+def _skip_down(x, y, caps, k, reach):  # noqa: ANN001, ANN202
+    """:func:`_skip_up` for the segments from k down: the run c .. c + n - 1 holds c .. k (c cut at 0)."""
+    if _beyond(x, y, caps, 6, max(k - _CAP_FAR + 1, 0), reach):
+        return _CAP_FAR
+    if _beyond(x, y, caps, 0, max(k - _CAP_NEAR + 1, 0), reach):
+        return _CAP_NEAR
+    return 0
+
+
+@_jit_inline
+def _nearer(x, y, k, table, best, best_j, best_r):  # noqa: ANN001, ANN202
+    """The best (squared distance, segment, distance) after evaluating segment k (a tie keeps the lower index)."""
+    d2 = _dist2(x, y, k, table)
+    if d2 < best or (d2 == best and k < best_j):
+        return d2, k, np.sqrt(d2)
+    return best, best_j, best_r
+
+
 @_jit
 def _run_circles(ax, ay, ux, uy, length, out_cx, out_cy, out_r):  # noqa: ANN001
     """Bounding circle of each run of :data:`_RUN` segments ``k .. k + _RUN - 1`` (cut at the table's end).
@@ -441,55 +471,34 @@ def _project_in_window(  # noqa: PLR0913
             e = min(bj + _CAP_NEAR, k_hi)
             if k <= e and table[k, 6] <= x_hi and not _beyond(x, y, caps, 0, k, best_r + tol):
                 while k <= e and table[k, 6] <= x_hi:
-                    d2 = _dist2(x, y, k, table)
-                    if d2 < best or (d2 == best and k < best_j):
-                        best = d2
-                        best_j = k
-                        best_r = np.sqrt(d2)
+                    best, best_j, best_r = _nearer(x, y, k, table, best, best_j, best_r)
                     k += 1
             k = a - 1
             e = max(bj - _CAP_NEAR, k_lo)
             if k >= e and table[k, 7] >= x_lo and not _beyond(x, y, caps, 0, max(k - _CAP_NEAR + 1, 0), best_r + tol):
                 while k >= e and table[k, 7] >= x_lo:
-                    d2 = _dist2(x, y, k, table)
-                    if d2 < best or (d2 == best and k < best_j):
-                        best = d2
-                        best_j = k
-                        best_r = np.sqrt(d2)
+                    best, best_j, best_r = _nearer(x, y, k, table, best, best_j, best_r)
                     k -= 1
         else:
             k = b + 1
             while k <= k_hi and table[k, 6] <= x_hi:
-                if _beyond(x, y, caps, 6, k, best_r + tol):
-                    k += _CAP_FAR
-                    continue
-                if _beyond(x, y, caps, 0, k, best_r + tol):
-                    k += _CAP_NEAR
+                n = _skip_up(x, y, caps, k, best_r + tol)
+                if n:
+                    k += n
                     continue
                 e = min(k + _CAP_NEAR - 1, k_hi)
                 while k <= e and table[k, 6] <= x_hi:
-                    d2 = _dist2(x, y, k, table)
-                    if d2 < best or (d2 == best and k < best_j):
-                        best = d2
-                        best_j = k
-                        best_r = np.sqrt(d2)
+                    best, best_j, best_r = _nearer(x, y, k, table, best, best_j, best_r)
                     k += 1
             k = a - 1
             while k >= k_lo and table[k, 7] >= x_lo:
-                # The run c .. c + n - 1 holds c .. k (c is cut at the table's start).
-                if _beyond(x, y, caps, 6, max(k - _CAP_FAR + 1, 0), best_r + tol):
-                    k -= _CAP_FAR
-                    continue
-                if _beyond(x, y, caps, 0, max(k - _CAP_NEAR + 1, 0), best_r + tol):
-                    k -= _CAP_NEAR
+                n = _skip_down(x, y, caps, k, best_r + tol)
+                if n:
+                    k -= n
                     continue
                 e = max(k - _CAP_NEAR + 1, k_lo)
                 while k >= e and table[k, 7] >= x_lo:
-                    d2 = _dist2(x, y, k, table)
-                    if d2 < best or (d2 == best and k < best_j):
-                        best = d2
-                        best_j = k
-                        best_r = np.sqrt(d2)
+                    best, best_j, best_r = _nearer(x, y, k, table, best, best_j, best_r)
                     k -= 1
         # (s, d) exactly as frenet._project_brute computes them, from the chosen segment (the same operations).
         k = best_j
@@ -791,6 +800,15 @@ def _lane_dist2(x, y, k, ax, ay, ux, uy, length, ray):  # noqa: ANN001, ANN202
     return a * a + b * b
 
 
+@_jit_inline
+def _lane_nearer(x, y, k, ax, ay, ux, uy, length, ray, best, best_k, best_r):  # noqa: ANN001, ANN202
+    """The best (squared distance, segment, distance) after evaluating lane segment k."""
+    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, ray)
+    if d2 < best:
+        return d2, k, np.sqrt(d2)
+    return best, best_k, best_r
+
+
 @_jit
 def _distance_to_lanes(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
     """Distance from each point to its lane's centerline (``_MapGeometry.nearest_on_lane``'s compiled dense
@@ -838,55 +856,34 @@ def _distance_to_lanes(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, q
             e = min(bj + _CAP_NEAR, last)
             if k <= e and not _beyond(x, y, caps, 0, k, best_r + tol):
                 while k <= e:
-                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, extend_end and k == last)
-                    if d2 < best:
-                        best = d2
-                        best_k = k
-                        best_r = np.sqrt(d2)
+                    best, best_k, best_r = _lane_nearer(x, y, k, ax, ay, ux, uy, length, extend_end and k == last, best, best_k, best_r)
                     k += 1
             k = a - 1  # bj - _CAP_NEAR .. a - 1: one capsule ending at a - 1
             e = max(bj - _CAP_NEAR, s0)
             if k >= e and not _beyond(x, y, caps, 0, max(k - _CAP_NEAR + 1, 0), best_r + tol):
                 while k >= e:
-                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, False)
-                    if d2 < best:
-                        best = d2
-                        best_k = k
-                        best_r = np.sqrt(d2)
+                    best, best_k, best_r = _lane_nearer(x, y, k, ax, ay, ux, uy, length, False, best, best_k, best_r)
                     k -= 1
         else:
             k = b + 1
             while k <= last:
-                if _beyond(x, y, caps, 6, k, best_r + tol):
-                    k += _CAP_FAR
-                    continue
-                if _beyond(x, y, caps, 0, k, best_r + tol):
-                    k += _CAP_NEAR
+                n = _skip_up(x, y, caps, k, best_r + tol)
+                if n:
+                    k += n
                     continue
                 e = min(k + _CAP_NEAR - 1, last)
                 while k <= e:
-                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, extend_end and k == last)
-                    if d2 < best:
-                        best = d2
-                        best_k = k
-                        best_r = np.sqrt(d2)
+                    best, best_k, best_r = _lane_nearer(x, y, k, ax, ay, ux, uy, length, extend_end and k == last, best, best_k, best_r)
                     k += 1
             k = a - 1
             while k >= s0:
-                # The run c .. c + n - 1 holds c .. k (c is cut at the map's first segment).
-                if _beyond(x, y, caps, 6, max(k - _CAP_FAR + 1, 0), best_r + tol):
-                    k -= _CAP_FAR
-                    continue
-                if _beyond(x, y, caps, 0, max(k - _CAP_NEAR + 1, 0), best_r + tol):
-                    k -= _CAP_NEAR
+                n = _skip_down(x, y, caps, k, best_r + tol)
+                if n:
+                    k -= n
                     continue
                 e = max(k - _CAP_NEAR + 1, s0)
                 while k >= e:
-                    d2 = _lane_dist2(x, y, k, ax, ay, ux, uy, length, False)
-                    if d2 < best:
-                        best = d2
-                        best_k = k
-                        best_r = np.sqrt(d2)
+                    best, best_k, best_r = _lane_nearer(x, y, k, ax, ay, ux, uy, length, False, best, best_k, best_r)
                     k -= 1
         prev_i = i
         prev_k = best_k
