@@ -1995,7 +1995,8 @@ class Route:
         lane_s_start_m: (L_r,) route s at which each lane starts; the first lane starts at or before 0 (the
             route begins inside it, ``back_m`` behind the earliest instance that uses it).
         clearance_m: (M-1,) per segment, a lower bound on its distance to the route's segments more than four
-            away (``_kernels.polyline_clearance``), or None. It only spares the compiled projection some search.
+            away (``_kernels.polyline_clearance``), or None. It only spares the compiled projection some search,
+            but it must be a true lower bound: a larger value would give wrong projections.
     """
 
     xy_m: NDArrayFloat
