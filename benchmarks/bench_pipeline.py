@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -255,8 +256,12 @@ def main() -> None:
     if args.repeats > 1:
         for path, kind, w, bare, pipe in rows:
             lo, hi = bare["spread"]
-            paired = "  ".join(f"{r:.2f}" for r in pipe["paired"])
-            extra = "; without the tables " + "  ".join(f"{r:.2f}" for r in pipe["paired_no_spill"]) if args.without_spill else ""
+            paired = "  ".join(f"{r:.2f}" for r in pipe["paired"]) + f" (median {statistics.median(pipe['paired']):.2f})"
+            extra = (
+                "; without the tables " + "  ".join(f"{r:.2f}" for r in pipe["paired_no_spill"])
+                + f" (median {statistics.median(pipe['paired_no_spill']):.2f})"
+                if args.without_spill else ""
+            )
             print(f"rounds, {path.name} [{kind}, {w} procs]: bare {lo:.2f} to {hi:.2f} s; pass / bare of the same round: {paired}{extra}")
     if args.stages:
         for path, kind, w, _, pipe in rows:
