@@ -14,7 +14,7 @@ from collections import defaultdict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -38,12 +38,12 @@ if TYPE_CHECKING:  # the calibration stages (and scipy) are imported when they r
     from replay.reliability import Family, RiskConfig
 
 
-_KINDS = ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")
-
-
 @dataclass
 class Counts:
     """Instance counts of one predictor, per scenario class."""
+
+    KINDS: ClassVar[tuple[str, ...]] = ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")
+    """The kinds of count, in the order the reports show them."""
 
     complete: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SCENARIO_LABELS, 0))
     partial: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SCENARIO_LABELS, 0))
@@ -65,7 +65,7 @@ class Counts:
 
     def merge(self, other: Counts) -> None:
         """Add the counts of ``other`` (another part of the same log)."""
-        for kind in _KINDS:
+        for kind in self.KINDS:
             mine = getattr(self, kind)
             for label, v in getattr(other, kind).items():
                 mine[label] += v
@@ -293,7 +293,7 @@ def _run_alignment(
         merged = _align_range(contents, cfg, scenario_map, work_dir, None, progress)
     counts, keys_of_topic = merged.counts, merged.keys_of_topic
     for info in contents.prediction_channels:
-        require_nonempty(info, sum(counts[k].total(kind) for k in keys_of_topic.get(info.topic, []) for kind in _KINDS if k in counts))
+        require_nonempty(info, sum(counts[k].total(kind) for k in keys_of_topic.get(info.topic, []) for kind in Counts.KINDS if k in counts))
     warnings = list(contents.warnings) + [w for w in merged.warnings if w not in contents.warnings]
     for key, c in counts.items():
         dropped = c.total("dropped_nonfinite")

@@ -53,15 +53,13 @@ def print_alignment(result) -> None:
         f"(classes from {result.scenario_source})"
     )
     rows = []
+    kinds = type(next(iter(result.counts.values()))).KINDS if result.counts else ()
     for key in sorted(result.counts):
         c = result.counts[key]
         for label in (*SCENARIO_LABELS, "all"):
-            if label == "all":
-                vals = [c.total(k) for k in ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")]
-            else:
-                vals = [getattr(c, k)[label] for k in ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")]
+            vals = [c.total(k) if label == "all" else getattr(c, k)[label] for k in kinds]
             rows.append([key, label, *(str(v) for v in vals)])
-    click.echo(_table(["predictor", "scenario", "complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start"], rows))
+    click.echo(_table(["predictor", "scenario", *kinds], rows))
 
 
 def _fmt(x: float, digits: int = 3) -> str:

@@ -251,8 +251,9 @@ def test_pass_aligns_against_windows_as_against_the_whole_tracks(demo_log, monke
 def test_instances_without_a_start_are_dropped_counted_and_reported(tmp_path) -> None:
     """A gap in the tracks around one prediction's t0 (0.8 s, more than max_gap_s): its 3 instances have a
     partly observed future but no start, so no reference route. They are dropped, counted per class as
-    dropped_no_start and named in a warning, and kept out of the tables (which hold the complete instances); the neighbouring messages' instances
-    (whose start is observed and whose future crosses the gap) stay, as partial."""
+    dropped_no_start and named in a warning, and kept out of the tables (which hold the complete instances);
+    the neighbouring messages' instances (whose start is observed and whose future crosses the gap) stay, as
+    partial."""
     from logs import T0, tiny_messages
 
     from replay.config import ReadConfig

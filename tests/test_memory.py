@@ -38,7 +38,6 @@ def test_freed_heap_blocks_go_back_to_the_os() -> None:
 _REUSE = """
 import resource, numpy as np
 from replay.memory import freed_memory_kept
-from replay import _kernels
 def faults(work):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     work()

@@ -41,7 +41,7 @@ def predictor_summary(ev: Evaluation, counts: Any) -> dict[str, Any]:
         pm = ev.points[label]
         c = {
             k: (getattr(counts, k)[label] if label != "all" else counts.total(k))
-            for k in ("complete", "partial", "no_future", "dropped_nonfinite", "dropped_no_start")
+            for k in counts.KINDS
         }
         alphas = {}
         for alpha in ev.calibration.alphas:
