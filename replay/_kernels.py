@@ -809,8 +809,8 @@ def _lane_nearer(x, y, k, ax, ay, ux, uy, length, ray, best, best_k, best_r):  #
     return best, best_k, best_r
 
 
-@_jit
-def _distance_to_lanes(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
+@_jit_inline
+def _lane_distances(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
     """Distance from each point to its lane's centerline (``_MapGeometry.nearest_on_lane``'s compiled dense
     search: clipped at the lane's start, and at its end unless ``extend_end``; NaN for a non-finite point).
 
@@ -890,6 +890,12 @@ def _distance_to_lanes(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, q
         out[p] = np.sqrt(best)
 
 
+@_jit
+def _distance_to_lanes(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, qy, extend_end, out):  # noqa: ANN001
+    """:func:`_lane_distances` as a kernel."""
+    _lane_distances(ax, ay, ux, uy, length, caps, clear, seg_off, lane, qx, qy, extend_end, out)
+
+
 def lane_search(seg_a: NDArrayFloat, seg_u: NDArrayFloat, seg_len: NDArrayFloat, seg_off: NDArrayInt) -> tuple:
     """What :func:`distance_to_lanes` needs of a map beyond its segments (compute once per map): the capsules of
     every segment's runs of :data:`_CAP_NEAR` and :data:`_CAP_FAR` segments, (S, 12), every segment's
@@ -946,6 +952,231 @@ def distance_to_lanes(
         np.ascontiguousarray(pts[:, 0], f64), np.ascontiguousarray(pts[:, 1], f64), bool(extend_end), out,
     )
     return out
+
+
+@_jit_inline
+def _pairwise_sum(a, lo, n):  # noqa: ANN001, ANN202
+    """numpy's sum of ``a[lo:lo + n]`` (float64, contiguous), bit for bit: its pairwise summation, blocks of at
+    most 128 numbers (:func:`_pairwise_block`) from halving (at multiples of eight) the range, their sums added
+    as numpy's recursion adds them (here by an explicit stack: numba's cache does not keep recursive helpers)."""
+    if n <= 128:
+        return _pairwise_block(a, lo, n)
+    f_lo = np.empty(64, np.int64)  # a frame: a range, where it is (0: new, 1: left half summed, 2: both)
+    f_n = np.empty(64, np.int64)
+    f_state = np.empty(64, np.int64)
+    f_left = np.empty(64)
+    f_lo[0] = lo
+    f_n[0] = n
+    f_state[0] = 0
+    sp = 1
+    total = 0.0  # the sum of the range last finished
+    while sp > 0:
+        k = sp - 1
+        m = f_n[k]
+        half = m // 2
+        half -= half % 8
+        if m <= 128:
+            total = _pairwise_block(a, f_lo[k], m)
+            sp -= 1
+        elif f_state[k] == 0:
+            f_state[k] = 1
+            f_lo[sp] = f_lo[k]
+            f_n[sp] = half
+            f_state[sp] = 0
+            sp += 1
+        elif f_state[k] == 1:
+            f_left[k] = total
+            f_state[k] = 2
+            f_lo[sp] = f_lo[k] + half
+            f_n[sp] = m - half
+            f_state[sp] = 0
+            sp += 1
+        else:
+            total = f_left[k] + total
+            sp -= 1
+    return total
+
+
+@_jit_inline
+def _pairwise_block(a, lo, n):  # noqa: ANN001, ANN202
+    """numpy's pairwise sum of ``a[lo:lo + n]`` for n <= 128: eight partial sums, then the rest in order."""
+    if n < 8:
+        total = 0.0
+        for i in range(n):
+            total += a[lo + i]
+        return total
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    total = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        total += a[lo + i]
+        i += 1
+    return total
+
+
+@_jit_inline
+def _wrap_angle(angle):  # noqa: ANN001, ANN202
+    """``frenet._wrap``: the angle in [-pi, pi), by numpy's float remainder (the sign of the divisor)."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+@_jit
+def _follow_lanes(  # noqa: PLR0913
+    succ_off, succ, lane_len, start_heading, end_heading, ax, ay, ux, uy, length, caps, clear, seg_off,
+    covered, need, arc, gx, gy, max_lanes, seq,
+):  # noqa: ANN001
+    """``frenet.select_routes``' walk along successors, instance by instance (see :func:`follow_lanes`)."""
+    b, t = arc.shape
+    n_max = 1
+    for c in range(succ_off.shape[0] - 1):
+        n_max = max(n_max, succ_off[c + 1] - succ_off[c])
+    use = np.empty(t, np.bool_)
+    lanes = np.empty(n_max * t, np.int64)
+    qx = np.empty(n_max * t)
+    qy = np.empty(n_max * t)
+    dist = np.empty(n_max * t)
+    row = np.zeros(t)
+    score = np.empty(n_max)
+    turn = np.empty(n_max)
+    for i in range(b):
+        c = seq[i, 0]
+        cov = covered[i]
+        if c < 0 or not cov < need[i]:
+            continue
+        for step in range(max_lanes):
+            o = succ_off[c]
+            n = succ_off[c + 1] - o
+            if n == 0:
+                break
+            pick = 0
+            if n > 1:
+                # frenet._choose_successor for one instance: the guide points past the fork, scored per branch by
+                # their mean distance to it (extended along its end tangent), ties by the smaller turn.
+                nonempty = True
+                for k in range(n):
+                    nonempty = nonempty and seg_off[succ[o + k] + 1] > seg_off[succ[o + k]]
+                m = 0
+                for j in range(t):
+                    x = gx[i, j]
+                    y = gy[i, j]
+                    use[j] = arc[i, j] - cov >= 0.0 and np.isfinite(x) and np.isfinite(y) and nonempty
+                    m += use[j]
+                by_turn = 0
+                for k in range(n):
+                    tk = abs(_wrap_angle(start_heading[succ[o + k]] - end_heading[c]))
+                    turn[k] = tk if np.isfinite(tk) else np.pi
+                    if turn[k] < turn[by_turn]:
+                        by_turn = k
+                if m == 0:
+                    pick = by_turn
+                else:
+                    for k in range(n):
+                        q = 0
+                        for j in range(t):
+                            if use[j]:
+                                lanes[k * m + q] = succ[o + k]
+                                qx[k * m + q] = gx[i, j]
+                                qy[k * m + q] = gy[i, j]
+                                q += 1
+                    _lane_distances(ax, ay, ux, uy, length, caps, clear, seg_off, lanes[: n * m], qx[: n * m],
+                                    qy[: n * m], True, dist[: n * m])
+                    for k in range(n):
+                        q = 0
+                        for j in range(t):
+                            if use[j]:
+                                row[j] = dist[k * m + q]
+                                q += 1
+                            else:
+                                row[j] = 0.0
+                        score[k] = _pairwise_sum(row, 0, t) / m
+                    # np.argmin's choice (the first NaN, else the first minimum); then exact ties by the turn.
+                    pick = 0
+                    for k in range(1, n):
+                        if np.isnan(score[pick]):
+                            break
+                        if np.isnan(score[k]) or score[k] < score[pick]:
+                            pick = k
+                    ties = 0
+                    for k in range(n):
+                        if abs(score[k] - score[pick]) <= 1e-9:
+                            ties += 1
+                    if ties > 1:
+                        best = np.inf
+                        first = pick
+                        for k in range(n):
+                            if abs(score[k] - score[first]) <= 1e-9 and turn[k] < best:
+                                best = turn[k]
+                                pick = k
+            c = succ[o + pick]
+            seq[i, step + 1] = c
+            cov += lane_len[c]
+            if not cov < need[i]:
+                break
+
+
+def follow_lanes(
+    succ_off: NDArrayInt,
+    succ: NDArrayInt,
+    lane_len: NDArrayFloat,
+    start_heading: NDArrayFloat,
+    end_heading: NDArrayFloat,
+    seg_off: NDArrayInt,
+    search: tuple,
+    start_lane: NDArrayInt,
+    covered: NDArrayFloat,
+    need: NDArrayFloat,
+    arc: NDArrayFloat,
+    guide: NDArrayFloat,
+    max_lanes: int,
+) -> NDArrayInt:
+    """Each instance's lane sequence from its start lane, in one compiled pass: ``frenet.select_routes``' loop.
+
+    From the start lane, successors are followed while the route length ``covered`` (from the start foot) is
+    below ``need``: the only successor, or at a fork the branch whose distance to the guide points past the fork
+    (travelled ``arc`` beyond ``covered``) is smallest on average (``frenet._choose_successor``: the same float64
+    distances, the same sums as numpy's, the same ties), at most ``max_lanes`` lanes on.
+
+    Args:
+        succ_off, succ: the map's successor CSR (lane indices).
+        lane_len, start_heading, end_heading: (L,) per lane.
+        seg_off: (L+1,) lane i's segments are ``seg_off[i]:seg_off[i+1]``.
+        search: :func:`lane_search` of the map.
+        start_lane: (B,) start lane, -1 for none.
+        covered: (B,) route length past the start foot at the end of the start lane.
+        need: (B,) route length wanted.
+        arc: (B, T) travelled arc of each guide point (NaN: none).
+        guide: (B, T, 2) guide points.
+        max_lanes: most lanes followed past the start lane.
+
+    Returns:
+        (B, 1 + n) lane sequences, -1 past their end (n: the most lanes any instance followed).
+    """
+    f64, i64 = np.float64, np.int64
+    b = start_lane.shape[0]
+    seq = np.full((b, 1 + max_lanes), -1, dtype=i64)
+    seq[:, 0] = start_lane
+    caps, clear, (ax, ay, ux, uy, length) = search
+    guide = np.asarray(guide, f64)
+    _follow_lanes(
+        np.ascontiguousarray(succ_off, i64), np.ascontiguousarray(succ, i64), np.ascontiguousarray(lane_len, f64),
+        np.ascontiguousarray(start_heading, f64), np.ascontiguousarray(end_heading, f64), ax, ay, ux, uy, length,
+        caps, clear, np.ascontiguousarray(seg_off, i64), np.ascontiguousarray(covered, f64),
+        np.ascontiguousarray(need, f64), np.ascontiguousarray(arc, f64), np.ascontiguousarray(guide[..., 0]),
+        np.ascontiguousarray(guide[..., 1]), int(max_lanes), seq,
+    )
+    used = int(np.max(np.count_nonzero(seq >= 0, axis=1), initial=1))
+    return seq[:, : max(used, 1)]
 
 
 @_jit
@@ -1371,4 +1602,7 @@ def warm() -> list[str]:
     lane_candidates(np.zeros((1, 4)), np.array([0, 1]), np.zeros((1, 2)), np.ones((1, 2)), np.ones(1),
                     np.zeros(1), i, np.zeros((1, 2)), 1.0)
     distance_to_lanes(np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.array([0, 1]), i, np.zeros((1, 2)), True)
+    search = lane_search(np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.array([0, 1]))
+    follow_lanes(ro(np.array([0, 0])), ro(i[:0]), np.ones(1), z[:1], z[:1], np.array([0, 1]), search, i, z[:1],
+                 z[:1] + 1, np.zeros((1, 1)), np.zeros((1, 1, 2)), 1)  # the map's successor arrays come read-only
     return [name for name, obj in globals().items() if isinstance(obj, _Lazy) and obj._compiled is not None]

@@ -2594,6 +2594,53 @@ def _choose_successor(
     return np.where(count > 0, choice, by_turn).astype(np.int64)
 
 
+def _follow_successors(
+    lane_map: LaneMap,
+    geo: _MapGeometry,
+    start_lane: NDArrayInt,
+    covered: NDArrayFloat,
+    need: NDArrayFloat,
+    arc: NDArrayFloat,
+    guide: NDArrayFloat,
+) -> NDArrayInt:
+    """(B, n) each instance's lane sequence from its start lane (-1: none, and past the sequence's end).
+
+    Successors are followed while the route past the start foot (``covered``, growing by each lane's length) is
+    shorter than ``need``, each fork resolved by :func:`_choose_successor` from the guide points past it (their
+    travelled ``arc`` beyond ``covered``), for at most :data:`_MAX_ROUTE_LANES` lanes. The compiled kernels walk
+    instance by instance (:func:`replay._kernels.follow_lanes`: the same distances, sums and ties); without them,
+    a loop over lanes, vectorised over the instances on each.
+    """
+    if _kernels.enabled():
+        return _kernels.follow_lanes(
+            lane_map.successor_offsets, lane_map.successor_index, geo.lane_len, geo.start_heading, geo.end_heading,
+            geo.seg_off, geo.lane_search(), start_lane, covered, need, arc, guide, _MAX_ROUTE_LANES,
+        )
+    b = start_lane.shape[0]
+    cur = start_lane.copy()
+    covered = covered.copy()
+    seq = [cur.copy()]
+    active = (cur >= 0) & (covered < need)
+    for _ in range(_MAX_ROUTE_LANES):
+        if not active.any():
+            break
+        nxt = np.full(b, -1, dtype=np.int64)
+        for lane in np.unique(cur[active]):  # a loop over lanes, vectorised over the instances on each
+            members = np.flatnonzero(active & (cur == lane))
+            succ = lane_map.successors(int(lane))
+            if succ.size == 1:
+                nxt[members] = succ[0]
+            elif succ.size > 1:
+                ahead = arc[members] - covered[members, None]
+                nxt[members] = succ[_choose_successor(geo, int(lane), succ, guide[members], ahead)]
+        go = nxt >= 0
+        seq.append(nxt)
+        covered[go] += geo.lane_len[nxt[go]]
+        cur = np.where(go, nxt, cur)
+        active = go & (covered < need)
+    return np.stack(seq, axis=1)
+
+
 def _build_route(
     lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt, cut_s: float
 ) -> Route | None:
@@ -2779,28 +2826,8 @@ def select_routes(
     need = need + length_margin_m
 
     matched = start_lane >= 0
-    cur = start_lane.copy()
-    covered = np.where(matched, geo.lane_len[np.maximum(cur, 0)] - np.nan_to_num(foot_s), 0.0)
-    seq = [cur.copy()]
-    active = matched & (covered < need)
-    for _ in range(_MAX_ROUTE_LANES):
-        if not active.any():
-            break
-        nxt = np.full(b, -1, dtype=np.int64)
-        for lane in np.unique(cur[active]):  # a loop over lanes, vectorised over the instances on each
-            members = np.flatnonzero(active & (cur == lane))
-            succ = lane_map.successors(int(lane))
-            if succ.size == 1:
-                nxt[members] = succ[0]
-            elif succ.size > 1:
-                ahead = arc[members] - covered[members, None]
-                nxt[members] = succ[_choose_successor(geo, int(lane), succ, guide[members], ahead)]
-        go = nxt >= 0
-        seq.append(nxt)
-        covered[go] += geo.lane_len[nxt[go]]
-        cur = np.where(go, nxt, cur)
-        active = go & (covered < need)
-    seqs = np.stack(seq, axis=1)
+    covered = np.where(matched, geo.lane_len[np.maximum(start_lane, 0)] - np.nan_to_num(foot_s), 0.0)
+    seqs = _follow_successors(lane_map, geo, start_lane, covered, need, arc, guide)
 
     route_of = np.full(b, -1, dtype=np.int64)
     start_s = path_s.copy()

@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_frenet import _arc, _roundabout_map, _test_paths, _test_routes, _wavy_route
+from test_frenet import _arc, _roundabout_map, _split_map, _test_paths, _test_routes, _wavy_route
 
 from replay import _kernels, frenet
 from replay.frenet import frenet_errors, project, project_batched, project_path_batched
+from replay.model import LaneMap
 
 needs_numba = pytest.mark.skipif(not _kernels.HAVE_NUMBA, reason="numba is not installed (the optional 'fast' extra)")
 
@@ -391,6 +392,68 @@ def test_distance_to_lanes_equals_nearest_on_lane() -> None:
     wrong = _kernels.distance_to_lanes(geo.seg_a, geo.seg_u, geo.seg_len, geo.seg_off, lane, pts, True,
                                        (caps, np.full_like(clear, np.inf), coords))
     assert not np.allclose(wrong, got, equal_nan=True)
+
+
+@needs_numba
+def test_pairwise_sum_is_numpys_sum_bit_for_bit() -> None:
+    """The successor scores' sums are numpy's own (pairwise, eight partial sums, halves above 128 numbers)."""
+    if not hasattr(_kernels._pairwise_sum, "py_func"):
+        _kernels.warm()  # the helpers become numba functions with the first kernel
+    rng = np.random.default_rng(3)
+    for n in [*range(0, 40), 63, 64, 65, 79, 80, 81, 127, 128, 129, 130, 250, 256, 257, 300, 1000, 4099]:
+        for scale in (1.0, 1e6, 1e-6):
+            a = rng.standard_normal(n + 5) * scale * rng.choice([1.0, 1e3], n + 5)
+            for lo in (0, 5):
+                want = float(np.sum(a[lo : lo + n]))
+                got = _kernels._pairwise_sum(a, lo, n) if lo + n <= a.shape[0] else want
+                assert got == want or (np.isnan(got) and np.isnan(want)), (n, scale, lo, got, want)
+
+
+def _fork_map() -> LaneMap:
+    """Lane 1 to x=50, then three branches: 2 straight on, 3 its exact copy (an exact tie of the guide's
+    distances, the same turn), 4 turning left; 4 leads on to 5 and 6, a second fork."""
+    approach = np.stack([np.linspace(0, 50, 11), np.zeros(11)], axis=1)
+    straight = np.stack([np.linspace(50, 100, 11), np.zeros(11)], axis=1)
+    left = np.stack([50 + 30 * np.sin(np.linspace(0, np.pi / 2, 12)), 30 - 30 * np.cos(np.linspace(0, np.pi / 2, 12))], axis=1)
+    up = np.stack([np.full(6, 80.0), np.linspace(30, 80, 6)], axis=1)
+    back = np.stack([np.linspace(80, 40, 6), np.linspace(30, 60, 6)], axis=1)
+    return LaneMap.from_lanes([1, 2, 3, 4, 5, 6], [approach, straight, straight.copy(), left, up, back],
+                              [[2, 3, 4], [], [], [5, 6], [], []])
+
+
+@needs_numba
+@pytest.mark.parametrize("name, t", [("roundabout", 60), ("split", 30), ("fork", 80), ("fork", 150)],
+                         ids=["roundabout", "split", "fork_T80", "fork_T150"])
+def test_successor_walk_compiled_equals_numpy(name: str, t: int) -> None:
+    """The lane sequences of select_routes' walk, compiled (instance by instance) and in numpy (lane by lane):
+    identical, on forks scored by the guide, exact ties (told apart by the turn, then the index), guides that
+    end before the fork or hold NaN points, and more than 128 steps (numpy's halved sums)."""
+    m = {"roundabout": _roundabout_map, "split": _split_map, "fork": _fork_map}[name]()
+    geo = frenet._map_geometry(m)
+    rng = np.random.default_rng(11)
+    n = 400
+    lanes = m.num_lanes
+    start_lane = rng.integers(-1, lanes, n)
+    # Guides: random walks from each start lane's first vertex, with headings spread over all branches.
+    first = m.centerline_xy_m[m.centerline_offsets[np.maximum(start_lane, 0)]]
+    head = rng.uniform(-np.pi, np.pi, n)[:, None] + np.cumsum(rng.normal(0, 0.05, (n, t)), axis=1)
+    speed = rng.uniform(0.0, 2.5, (n, 1))
+    guide = first[:, None, :] + np.cumsum(speed[..., None] * np.stack([np.cos(head), np.sin(head)], axis=-1), axis=1)
+    guide[rng.random((n, t)) < 0.05] = np.nan
+    arc = np.where(rng.random((n, t)) < 0.03, np.nan, np.cumsum(np.hypot(*np.diff(np.concatenate([first[:, None], guide], axis=1), axis=1).T).T, axis=1))
+    covered = np.where(start_lane >= 0, geo.lane_len[np.maximum(start_lane, 0)] * rng.uniform(0, 1, n), 0.0)
+    need = rng.uniform(0, 3 * geo.lane_len.max(), n)
+    args = (m, geo, start_lane, covered, need, arc, guide)
+    ref, got = _Path.both(frenet._follow_successors, *args)
+    assert ref.shape[1] >= got.shape[1]  # numpy may end on a column of -1 (an iteration with nothing to follow)
+    assert (ref[:, got.shape[1] :] == -1).all()
+    np.testing.assert_array_equal(ref[:, : got.shape[1]], got)
+    forks = np.isin(got[:, :-1], np.flatnonzero(np.diff(m.successor_offsets) > 1)) & (got[:, 1:] >= 0)
+    assert forks.sum() > 50  # the forks were scored, not just followed
+    if name == "fork":
+        chosen = got[:, 1][(got[:, 0] == 0) & (got[:, 1] >= 0)]
+        assert set(chosen.tolist()) == {1, 3}  # the exact copy (lane 3, index 2) never wins its tie with lane 2
+    assert np.array_equal(covered, args[3])  # the inputs are left as they were
 
 
 # ----------------------------------------------------------------------------------------------------------
