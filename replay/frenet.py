@@ -67,6 +67,7 @@ map, and the most probable predicted mode (the *guide*). The observed future nev
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import os
 import threading
@@ -2019,8 +2020,7 @@ class Route:
             )
         if self.clearance_m is not None and self.clearance_m.shape != (m - 1,):
             raise ValueError(f"Route.clearance_m: expected shape ({m - 1},), got {self.clearance_m.shape}")
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
+        for v in (self.xy_m, self.s_m, self.lane_index, self.lane_s_start_m, self.clearance_m):  # the fields
             if v is not None:
                 v.flags.writeable = False
 
@@ -2594,6 +2594,20 @@ def _choose_successor(
     return np.where(count > 0, choice, by_turn).astype(np.int64)
 
 
+def _unique_rows(a: NDArrayInt) -> tuple[NDArrayInt, NDArrayInt]:
+    """``np.unique(a, axis=0, return_inverse=True)`` of a 2-D integer array (the rows in lexicographic order, and
+    each row's index among them), by one lexsort instead of numpy's sort of a structured view."""
+    if a.shape[0] == 0:
+        return a[:0], np.zeros(0, dtype=np.int64)
+    order = np.lexsort(a.T[::-1])
+    sa = a[order]
+    new = np.ones(a.shape[0], dtype=bool)
+    new[1:] = np.any(sa[1:] != sa[:-1], axis=1)
+    inverse = np.empty(a.shape[0], dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return sa[new], inverse
+
+
 def _follow_successors(
     lane_map: LaneMap,
     geo: _MapGeometry,
@@ -2675,7 +2689,7 @@ def _build_route(
         geo.route_xy[key] = full
     full_xy, full_step, full_keep, full_starts, full_clear = full
     vs = geo.vertex_s[o0:o1]
-    k = int(np.searchsorted(vs, cut_s, side="right"))
+    k = bisect.bisect_right(vs, cut_s)  # np.searchsorted(vs, cut_s, side="right"), without its call overhead
     k = min(max(k, 1), o1 - o0 - 1)
     # The cut point on segment k - 1 .. k, in Python floats: the same float64 operations as on (2,) arrays
     # (np.hypot is the same function on scalars), at a fraction of the cost of a dozen tiny numpy calls.
@@ -2834,8 +2848,7 @@ def select_routes(
     routes: list[Route] = []
     rows = np.flatnonzero(matched)
     if rows.size:
-        uniq, inverse = np.unique(seqs[rows], axis=0, return_inverse=True)
-        inverse = inverse.reshape(-1)
+        uniq, inverse = _unique_rows(seqs[rows])
         cut = np.full(uniq.shape[0], np.inf)
         np.minimum.at(cut, inverse, foot_s[rows] - back_m)
         cut = np.maximum(cut, 0.0)

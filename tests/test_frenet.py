@@ -769,3 +769,16 @@ def test_frenet_errors_fast_equals_brute_and_route_cache(monkeypatch: pytest.Mon
             np.testing.assert_array_equal(np.isnan(a), np.isnan(b_), err_msg=name)
             np.testing.assert_allclose(a, b_, rtol=0, atol=1e-12, err_msg=name)
     assert len(frenet._map_geometry(m).route_cert) >= 1
+
+
+def test_unique_rows_is_numpys_unique_of_rows() -> None:
+    """The lane sequences' unique rows: numpy's order (lexicographic, -1 before lanes) and inverse."""
+    rng = np.random.default_rng(0)
+    for n, m in [(0, 3), (1, 1), (7, 2), (50, 5), (700, 8)]:
+        a = rng.integers(-1, 6, (n, m))
+        a[: n // 3, m // 2 :] = -1  # shorter sequences
+        want_u, want_i = np.unique(a, axis=0, return_inverse=True)
+        got_u, got_i = frenet._unique_rows(a)
+        np.testing.assert_array_equal(got_u, want_u)
+        np.testing.assert_array_equal(got_i, want_i.reshape(-1))
+    assert frenet._unique_rows(np.array([[2, -1], [1, 3], [2, -1], [1, -1]]))[1].tolist() == [2, 1, 2, 0]
