@@ -2655,19 +2655,10 @@ def _follow_successors(
     return np.stack(seq, axis=1)
 
 
-def _build_route(
-    lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt, cut_s: float
-) -> Route | None:
-    """Polyline of a lane sequence starting ``cut_s`` into its first lane; None if degenerate.
-
-    The sequence's uncut polyline, its step lengths and where each lane starts are cached per lane sequence
-    (``_MapGeometry.route_xy``): the vertices past the cut and their steps are slices of them, the same numbers
-    as computing them afresh, reused by every batch that follows the sequence.
-    """
-    first = int(lanes[0])
-    o0, o1 = int(lane_map.centerline_offsets[first]), int(lane_map.centerline_offsets[first + 1])
-    if o1 - o0 < 2:
-        return _build_route_uncached(lane_map, geo, lanes, cut_s)
+def _sequence_polyline(lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt) -> tuple:
+    """A lane sequence's uncut polyline, cached per sequence (``_MapGeometry.route_xy``): its vertices, step
+    lengths, which steps are kept (longer than :data:`_MIN_SEGMENT_M`), where each lane starts, and (compiled
+    path) the kept polyline's clearances with each vertex's place in it (see :func:`_build_route`)."""
     key = tuple(lanes.tolist())
     full = geo.route_xy.get(key)
     if full is None:
@@ -2687,19 +2678,24 @@ def _build_route(
         if len(geo.route_xy) >= _ROUTE_CACHE_MAX:
             geo.route_xy.clear()
         geo.route_xy[key] = full
-    full_xy, full_step, full_keep, full_starts, full_clear = full
-    vs = geo.vertex_s[o0:o1]
-    k = bisect.bisect_right(vs, cut_s)  # np.searchsorted(vs, cut_s, side="right"), without its call overhead
-    k = min(max(k, 1), o1 - o0 - 1)
-    # The cut point on segment k - 1 .. k, in Python floats: the same float64 operations as on (2,) arrays
-    # (np.hypot is the same function on scalars), at a fraction of the cost of a dozen tiny numpy calls.
-    (x0, y0), (x1, y1) = full_xy[k - 1].tolist(), full_xy[k].tolist()
-    sx, sy = x1 - x0, y1 - y0
-    seg_len = float(np.hypot(sx, sy))
-    frac = 0.0 if seg_len <= _MIN_SEGMENT_M else (cut_s - float(vs[k - 1])) / seg_len
-    c = min(max(frac, 0.0), 1.0) if frac == frac else frac  # np.clip (NaN stays NaN)
-    cx, cy = x0 + c * sx, y0 + c * sy
-    step0 = float(np.hypot(x1 - cx, y1 - cy))
+    return full
+
+
+def _build_route(
+    lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt, cut_s: float
+) -> Route | None:
+    """Polyline of a lane sequence starting ``cut_s`` into its first lane; None if degenerate.
+
+    The sequence's uncut polyline, its step lengths and where each lane starts are cached per lane sequence
+    (``_MapGeometry.route_xy``): the vertices past the cut and their steps are slices of them, the same numbers
+    as computing them afresh, reused by every batch that follows the sequence.
+    """
+    first = int(lanes[0])
+    o0, o1 = int(lane_map.centerline_offsets[first]), int(lane_map.centerline_offsets[first + 1])
+    if o1 - o0 < 2:
+        return _build_route_uncached(lane_map, geo, lanes, cut_s)
+    full_xy, full_step, full_keep, full_starts, full_clear = _sequence_polyline(lane_map, geo, lanes)
+    k, cx, cy, step0 = _cut_point(full_xy, geo.vertex_s[o0:o1], cut_s)
     # The polyline: the cut point, then the first lane's vertices from k and the other lanes' (steps from k on).
     m = full_xy.shape[0] - k  # vertices after the cut point
     xy = np.empty((m + 1, 2))
@@ -2737,6 +2733,102 @@ def _build_route(
             clear = None
     return Route(xy_m=xy, s_m=s_full, lane_index=np.asarray(lanes, np.int64).copy(), lane_s_start_m=lane_s,
                  clearance_m=clear)
+
+
+def _cut_point(full_xy: NDArrayFloat, vs: NDArrayFloat, cut_s: float) -> tuple[int, float, float, float]:
+    """Where a route starts ``cut_s`` into its first lane (lane s ``vs`` at its vertices, the first of
+    ``full_xy``): the first vertex k past the cut (1 <= k < len(vs)), the cut point and its distance to vertex k.
+
+    In Python floats: the same float64 operations as on (2,) arrays (np.hypot is the same function on scalars),
+    at a fraction of the cost of a dozen tiny numpy calls.
+    """
+    k = bisect.bisect_right(vs, cut_s)  # np.searchsorted(vs, cut_s, side="right"), without its call overhead
+    k = min(max(k, 1), vs.shape[0] - 1)
+    (x0, y0), (x1, y1) = full_xy[k - 1].tolist(), full_xy[k].tolist()
+    sx, sy = x1 - x0, y1 - y0
+    seg_len = float(np.hypot(sx, sy))
+    frac = 0.0 if seg_len <= _MIN_SEGMENT_M else (cut_s - float(vs[k - 1])) / seg_len
+    c = min(max(frac, 0.0), 1.0) if frac == frac else frac  # np.clip (NaN stays NaN)
+    cx, cy = x0 + c * sx, y0 + c * sy
+    return k, cx, cy, float(np.hypot(x1 - cx, y1 - cy))
+
+
+def _build_routes(lane_map: LaneMap, geo: _MapGeometry, seqs: NDArrayInt, cut_s: NDArrayFloat) -> list[Route | None]:
+    """``[_build_route(lane_map, geo, lanes, cut) for each row of seqs]`` (rows: lane sequences padded with -1),
+    the same numbers, with the polylines of all the rows assembled at once: their vertices, steps and kept
+    vertices in one array each, the arc lengths by one cumulative sum over a (rows, steps) grid (row by row in
+    order, as one row's cumsum), instead of a dozen small numpy calls per route."""
+    n = seqs.shape[0]
+    out: list[Route | None] = [None] * n
+    rows, parts = [], []
+    for u in range(n):
+        lanes = seqs[u][seqs[u] >= 0]
+        first = int(lanes[0])
+        o0, o1 = int(lane_map.centerline_offsets[first]), int(lane_map.centerline_offsets[first + 1])
+        cut = float(cut_s[u])
+        if o1 - o0 < 2:
+            out[u] = _build_route_uncached(lane_map, geo, lanes, cut)
+            continue
+        full = _sequence_polyline(lane_map, geo, lanes)
+        rows.append(u)
+        parts.append((lanes, cut, full, *_cut_point(full[0], geo.vertex_s[o0:o1], cut)))
+    if not rows:
+        return out
+    # Route r: vertices v0[r] .. v0[r] + m[r] (the cut point, then the sequence's from k), steps m[r].
+    m = np.array([p[2][0].shape[0] - p[3] for p in parts], dtype=np.int64)
+    v0 = np.zeros(m.shape[0], dtype=np.int64)
+    np.cumsum(m[:-1] + 1, out=v0[1:])
+    s0 = v0 - np.arange(m.shape[0])  # where route r's steps start
+    nv = int(v0[-1] + m[-1] + 1)
+    start = np.zeros(nv, dtype=bool)
+    start[v0] = True
+    after = ~start
+    xy = np.empty((nv, 2))
+    xy[v0] = [(p[4], p[5]) for p in parts]
+    xy[after] = np.concatenate([p[2][0][p[3] :] for p in parts])
+    step = np.concatenate([p[2][1][p[3] - 1 :] for p in parts])
+    step[s0] = [p[6] for p in parts]
+    keep = np.empty(nv, dtype=bool)
+    keep[v0] = True
+    keep[after] = np.concatenate([p[2][2][p[3] - 1 :] for p in parts])
+    keep[v0 + 1] = step[s0] > _MIN_SEGMENT_M
+    # Arc lengths: row r of the grid holds route r's steps, summed in order.
+    route_of_step = np.repeat(np.arange(m.shape[0]), m)
+    pos = np.arange(step.shape[0]) - s0[route_of_step]
+    grid = np.zeros((m.shape[0], int(m.max())))
+    grid[route_of_step, pos] = step
+    cum = np.cumsum(grid, axis=1)
+    s_all = np.zeros(nv)
+    s_all[after] = cum[route_of_step, pos]
+    # Each lane's start: the sequence's lane starts from vertex k - 1 on (the first lane: the cut point).
+    n_lanes = np.array([p[0].shape[0] for p in parts], dtype=np.int64)
+    lane_at = np.concatenate([p[2][3] for p in parts]) - np.repeat([p[3] - 1 for p in parts], n_lanes) + np.repeat(v0, n_lanes)
+    l0 = np.zeros(m.shape[0], dtype=np.int64)
+    np.cumsum(n_lanes[:-1], out=l0[1:])
+    lane_at[l0] = v0
+    lane_s = s_all[lane_at]
+    lane_s[l0] = [-p[1] for p in parts]
+    kept = np.add.reduceat(keep.astype(np.int64), v0)
+    xy_k, s_k = xy[keep], s_all[keep]
+    k0 = np.zeros(m.shape[0], dtype=np.int64)
+    np.cumsum(kept[:-1], out=k0[1:])
+    for r, (u, (lanes, cut, full, k, cx, cy, step0)) in enumerate(zip(rows, parts)):
+        n_kept = int(kept[r])
+        if n_kept < 2:
+            continue
+        clear = None
+        if full[4] is not None:  # the route's segments are the kept polyline's from vertex k on (see _build_route)
+            v_clear, v_index, v_kept = full[4]
+            if not step0 > _MIN_SEGMENT_M:
+                clear = v_clear[v_index[k] :]
+            elif v_kept[k]:
+                clear = v_clear[v_index[k] - 1 :]
+            if clear is not None and clear.shape[0] != n_kept - 1:
+                clear = None
+        a, b = int(k0[r]), int(k0[r]) + n_kept
+        out[u] = Route(xy_m=xy_k[a:b], s_m=s_k[a:b], lane_index=lanes, lane_s_start_m=lane_s[l0[r] : l0[r] + n_lanes[r]],
+                       clearance_m=clear)
+    return out
 
 
 def _build_route_uncached(
@@ -2853,9 +2945,7 @@ def select_routes(
         np.minimum.at(cut, inverse, foot_s[rows] - back_m)
         cut = np.maximum(cut, 0.0)
         new_id = np.full(uniq.shape[0], -1, dtype=np.int64)
-        for u in range(uniq.shape[0]):  # a loop over unique routes
-            lanes = uniq[u][uniq[u] >= 0]
-            route = _build_route(lane_map, geo, lanes, float(cut[u]))
+        for u, route in enumerate(_build_routes(lane_map, geo, uniq, cut)):
             if route is not None:
                 new_id[u] = len(routes)
                 routes.append(route)

@@ -782,3 +782,41 @@ def test_unique_rows_is_numpys_unique_of_rows() -> None:
         np.testing.assert_array_equal(got_u, want_u)
         np.testing.assert_array_equal(got_i, want_i.reshape(-1))
     assert frenet._unique_rows(np.array([[2, -1], [1, 3], [2, -1], [1, -1]]))[1].tolist() == [2, 1, 2, 0]
+
+
+@pytest.mark.parametrize("kernels", [False, True], ids=["numpy", "compiled"])
+def test_routes_built_together_equal_one_by_one(kernels: bool) -> None:
+    """select_routes builds a batch's routes together (_build_routes): the same vertices, arc lengths, lane
+    starts and clearances, bit for bit, as one route at a time; cuts inside a segment, exactly at a vertex (a
+    zero first step, dropped), at 0 and past the first lane's end."""
+    if kernels and not _kernels.HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    prev = _kernels.set_enabled(kernels)
+    built = 0
+    try:
+        for m in (_roundabout_map(), _split_map()):
+            geo = frenet._map_geometry(m)
+            seqs = [[4, 0, 1, 2, 6], [4, 0, 5], [0, 1, 2, 3, 0, 1], [3, 7, -1, -1], [1, -1, -1, -1]] if m.num_lanes > 3 else [
+                [0, 1, -1], [0, 2, -1], [1, -1, -1], [2, -1, -1]]
+            width = max(len(q) for q in seqs)
+            rows = np.array([q + [-1] * (width - len(q)) for q in seqs])
+            rng = np.random.default_rng(1)
+            for cuts in (rng.uniform(0, 30, len(seqs)), np.zeros(len(seqs)), np.full(len(seqs), 1e3),
+                         geo.vertex_s[m.centerline_offsets[rows[:, 0]] + 2]):  # the last: exactly at a vertex
+                got = frenet._build_routes(m, geo, rows, cuts)
+                for row, cut, g in zip(rows, cuts, got):
+                    want = frenet._build_route(m, geo, row[row >= 0], float(cut))
+                    assert (want is None) == (g is None)
+                    if want is None:  # fewer than two vertices past the cut
+                        continue
+                    built += 1
+                    for name in ("xy_m", "s_m", "lane_index", "lane_s_start_m", "clearance_m"):
+                        a, b = getattr(want, name), getattr(g, name)
+                        if a is None or b is None:
+                            assert a is None and b is None, name
+                        else:
+                            assert a.dtype == b.dtype and a.shape == b.shape, name
+                            assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), (name, row, cut)
+    finally:
+        _kernels.set_enabled(prev)
+    assert built >= 30
