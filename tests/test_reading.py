@@ -335,3 +335,79 @@ def test_without_a_summary_a_lost_channel_definition_is_counted_not_an_error_per
     assert len(report.warnings) == 2
     assert f"the chunk at byte {offset}," in report.warnings[0]
     assert f"skipped {later - len(got)} messages on channels that no record defines" in report.warnings[1]
+
+
+def _decoded_equal(a, b) -> bool:
+    return (a.predictor == b.predictor and a.step_s == b.step_s and a.first_step == b.first_step and a.t0_ns == b.t0_ns
+            and a.ids == b.ids and np.array_equal(a.num_modes, b.num_modes) and a.xy_m.dtype == b.xy_m.dtype
+            and np.array_equal(a.mode_prob.view(np.uint32), b.mode_prob.view(np.uint32))
+            and np.array_equal(a.xy_m.view(np.uint32), b.xy_m.view(np.uint32)))
+
+
+def _whole_parse(monkeypatch, msg):
+    """The message decoded from orjson's parse of all of it (the bulk-skipping fast path turned off)."""
+    from replay.io import native
+
+    with monkeypatch.context() as mp:
+        mp.setattr(native, "_split_xy", lambda data: None)
+        return native.decode_prediction_message(msg)
+
+
+def test_prediction_bulk_skipping_decode_equals_the_whole_parse(demo_log, monkeypatch):
+    """Every prediction message of the demo log (the writer's form: the fast path takes its xy_m out before
+    orjson) decodes to the same values, bit for bit, as from the whole message's parse."""
+    from mcap.reader import make_reader
+
+    from replay.io import native
+
+    n = 0
+    with demo_log.open("rb") as f:
+        for schema, ch, m in make_reader(f).iter_messages():
+            if schema.name != native.SCHEMA_PREDICTIONS or n >= 400:
+                continue
+            raw = native.RawMessage(ch.topic, m.log_time, m.data)
+            assert native._split_xy(m.data) is not None
+            assert _decoded_equal(native.decode_prediction_message(raw), _whole_parse(monkeypatch, raw))
+            n += 1
+    assert n == 400
+
+
+@pytest.mark.parametrize("mutate, fast", [
+    (lambda d: d, True),
+    # another member after xy_m, or xy_m first: not the writer's form, so the whole parse
+    (lambda d: d[:-1] + b',"note":"x"}', False),
+    (lambda d: b'{"xy_m":{"dtype":"float32","shape":[1,1,2],"data":"AAAAAAAAAAA="},' + d[1:], True),  # a duplicate: the last wins
+    (lambda d: d.replace(b'"shape":[6,10,2]', b'"shape":[6, 10, 2]'), True),
+    (lambda d: d.replace(b'"shape":[6,10,2]', b'"shape":[6.0,10,2]'), False),  # floats: as the whole parse takes them
+    (lambda d: d.replace(b'"predictor":{', b'"predictor":{"n":",\\"xy_m\\":{\\"dtype\\":\\"float32\\"",'), True),
+], ids=["as_written", "member_after", "duplicate_key_first", "spaces_in_shape", "float_shape", "pattern_in_a_string"])
+def test_prediction_bulk_skipping_decode_on_unusual_forms(monkeypatch, mutate, fast):
+    """Unusual but valid messages: the fast path is taken only where it gives the whole parse's values."""
+    from replay.io import native
+
+    topic, schema, t, data = next(m for m in tiny_messages() if m[0] == "/prediction")
+    assert b'"shape":[6,10,2]' in data
+    data = mutate(data)
+    raw = native.RawMessage(topic, t, data)
+    assert (native._load_prediction(raw)[1] is not None) == fast
+    assert _decoded_equal(native.decode_prediction_message(raw), _whole_parse(monkeypatch, raw))
+
+
+@pytest.mark.parametrize("mutate, fragment", [
+    (lambda d: d.replace(b'"shape":[6,10,2]', b'"shape":[6,10,3]'), "xy_m"),
+    (lambda d: d[:-6] + b'!!"}}', "xy_m"),  # not base64: binascii's lenient decode, then the byte count
+    (lambda d: b'{' + d[d.index(b',"xy_m"'):], "not valid JSON"),  # '{,"xy_m"...': not JSON at all
+], ids=["shape_contradicts", "bad_base64", "leading_comma"])
+def test_prediction_bulk_skipping_decode_errors_are_the_whole_parses(monkeypatch, mutate, fragment):
+    """Where the fast path has any doubt, the message goes through the whole parse and its checks: the same
+    error, naming the topic, the log time and the field."""
+    from replay.io import native
+
+    topic, schema, t, data = next(m for m in tiny_messages() if m[0] == "/prediction")
+    raw = native.RawMessage(topic, t, mutate(data))
+    with pytest.raises(LogFormatError, match=fragment) as fast:
+        native.decode_prediction_message(raw)
+    with pytest.raises(LogFormatError) as whole:
+        _whole_parse(monkeypatch, raw)
+    assert str(fast.value) == str(whole.value)
+    assert f"topic {topic} at log time {t}" in str(fast.value)

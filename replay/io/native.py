@@ -376,9 +376,53 @@ class DecodedPredictions:
     xy_m: np.ndarray  # (sum K, T, 2)
 
 
+_XY_MEMBER = b',"xy_m":{"dtype":"float32","shape":['
+_XY_DATA = b'],"data":"'
+_XY_END = b'"}}'
+
+
+def _split_xy(data: bytes) -> tuple[bytes, list, memoryview] | None:
+    """The writer's prediction message without its bulk: (the JSON before its last member, ``xy_m``, closed;
+    the shape's JSON list; the base64 text of its data), or None if the message does not end with the member
+    ``,"xy_m":{"dtype":"float32","shape":[...],"data":"..."}}`` exactly as uqreplay writes it.
+
+    The bulk (tens of kB of base64) then never becomes a Python string: orjson parses the rest (about 1 kB), and
+    the base64 is decoded from the message's own bytes. The rest must parse as one JSON object for this to be
+    used, which it does only when that member is the top-level object's last (a ``,`` outside any string, one
+    level deep); base64 holds no quote or backslash, so the member's data string ends where the message does.
+    """
+    i = data.find(_XY_MEMBER)
+    if i < 0 or not data.endswith(_XY_END):
+        return None
+    a = i + len(_XY_MEMBER)
+    j = data.find(_XY_DATA, a, a + 64)
+    if j < 0:
+        return None
+    return data[:i] + b"}", data[a - 1 : j + 1], memoryview(data)[j + len(_XY_DATA) : len(data) - len(_XY_END)]
+
+
+def _load_prediction(msg: RawMessage) -> tuple[dict[str, Any], tuple[list, bytes] | None]:
+    """The message's JSON object, and its ``xy_m`` (shape, decoded float32 bytes) when :func:`_split_xy` took it
+    out (then the object lacks it); else the whole object and None."""
+    split = _split_xy(msg.data)
+    if split is not None:
+        head, shape, b64 = split
+        try:
+            obj = orjson.loads(head)
+            dims = orjson.loads(shape)
+            raw = pybase64.b64decode(b64, validate=True)
+        except (orjson.JSONDecodeError, ValueError, binascii.Error):
+            pass
+        else:
+            # (a non-empty object: "{" then the member would be "{,", not JSON)
+            if type(obj) is dict and obj and type(dims) is list and all(type(d) is int for d in dims):
+                return obj, (dims, raw)
+    return _load(msg), None
+
+
 def decode_prediction_message(msg: RawMessage, use_log_time: bool = False, fallback: PredictorId | None = None) -> DecodedPredictions:
     """Decode one ``uqreplay.PredictionBatch`` message and check its shapes against its fields."""
-    obj = _load(msg)
+    obj, xy = _load_prediction(msg)
     pred = obj.get("predictor") or {}
     if pred.get("name"):
         predictor = PredictorId(str(pred["name"]), str(pred.get("version", "")))
@@ -415,8 +459,20 @@ def decode_prediction_message(msg: RawMessage, use_log_time: bool = False, fallb
         num_modes=num_modes,
         # float32 views of the decoded bytes, as logged: stack_predictions widens them as it pads (one copy).
         mode_prob=_float32_array(obj, "mode_prob", msg, (total,)),
-        xy_m=_float32_array(obj, "xy_m", msg, (total, t_steps, 2)),
+        xy_m=_xy_array(obj, xy, msg, (total, t_steps, 2)),
     )
+
+
+def _xy_array(obj: dict[str, Any], xy: tuple[list, bytes] | None, msg: RawMessage, shape: tuple[int, ...]) -> np.ndarray:
+    """The ``xy_m`` field: from what :func:`_load_prediction` took out of the message when it is in the writer's
+    form with the expected shape and byte count; else (any doubt, any error) from the whole message's object, with
+    :func:`_float32_array`'s checks and messages."""
+    if xy is not None:
+        dims, raw = xy
+        if dims == list(shape) and len(raw) == 4 * math.prod(shape):
+            return np.frombuffer(raw, dtype=np.float32).reshape(shape)
+        obj = _load(msg)
+    return _float32_array(obj, "xy_m", msg, shape)
 
 
 def _float32_array(obj: dict[str, Any], name: str, msg: RawMessage, shape: tuple[int, ...]) -> np.ndarray:
