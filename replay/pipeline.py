@@ -8,6 +8,7 @@ instances to one table per predictor (Arrow IPC files, :mod:`replay.io.aligned_s
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 import tempfile
 from collections import defaultdict
@@ -194,14 +195,22 @@ def _align_range(
     work_dir: Path,
     time_range: tuple[int | None, int | None] | None,
     progress: Callable[[int], None] | None,
+    processes: int = 1,
 ) -> _RangeResult:
-    """Stream the predictions of one log-time range (None: the whole log, in file order) into tables."""
+    """Stream the predictions of one log-time range (None: the whole log, in file order) into tables.
+
+    ``processes`` is how many ranges run at once: the next batch is decoded on a background thread
+    (:mod:`replay.io.prefetch`) only where this process has a core to itself beside it. Where every core runs a
+    range, the thread only competes with the other processes (the 514 MB log's pass on two: 8.5 against 9.1 s on
+    average, the same results).
+    """
     stores: dict[str, _PredictorStore] = {}
     counts: dict[str, Counts] = defaultdict(Counts)
     keys_of_topic: dict[str, list[str]] = defaultdict(list)
     report = ReadReport(contents.path)
     try:
-        for info, batch in prefetched(iter_prediction_batches(contents, cfg, report, time_range)):
+        batches = iter_prediction_batches(contents, cfg, report, time_range)
+        for info, batch in prefetched(batches) if (os.cpu_count() or 1) // max(processes, 1) >= 2 else batches:
             # One key per channel and configuration (T, step_s, first_step): see replay.io.log.
             key = batch.predictor.key
             aligned, nonfinite, no_start = align_batch(batch, contents, cfg, scenario_map)
@@ -281,7 +290,7 @@ def _run_alignment(
     if len(shards) > 1:
         def job(i: int, report: Callable[[int], None]) -> _RangeResult:
             frenet.use_threads_for(len(shards))  # the cores are shared by the processes
-            return _align_range(contents, cfg, scenario_map, work_dir / f"range{i:03d}", shards[i], report)
+            return _align_range(contents, cfg, scenario_map, work_dir / f"range{i:03d}", shards[i], report, len(shards))
 
         try:
             merged = _merge_ranges(run_jobs(job, len(shards), progress), work_dir)
