@@ -307,6 +307,60 @@ def _run_capsules(ax, ay, ux, uy, length, run, out):  # noqa: ANN001
         out[k, 5] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9 * (1.0 + abs(x0) + abs(y0) + chord)
 
 
+@_jit
+def _merged_capsules(ax, ay, ux, uy, length, small, step, run, out):  # noqa: ANN001
+    """:func:`_run_capsules` of runs of ``run`` segments from those of ``step`` (``small``; ``run`` a multiple of
+    ``step``): the chord as there, the radius the largest of the small runs' chord end points' distances from it
+    plus their radii. A small capsule is its chord widened by its radius, and the distance from the big chord is
+    convex along a small chord, so the small capsule (which holds its segments) lies within that radius. Looser
+    than from the segments' own ends, by a small capsule's radius at most: a bound all the same, at a quarter of
+    the cost (the radius rounded up as there)."""
+    n = ax.shape[0]
+    for k in range(n):
+        e = min(k + run, n) - 1
+        x0 = ax[k]
+        y0 = ay[k]
+        dx = ax[e] + length[e] * ux[e] - x0
+        dy = ay[e] + length[e] * uy[e] - y0
+        chord = np.sqrt(dx * dx + dy * dy)
+        cux = 1.0
+        cuy = 0.0
+        if chord > 1e-9:
+            cux = dx / chord
+            cuy = dy / chord
+        else:
+            chord = 0.0
+        r = 0.0
+        for j in range(k, e + 1, step):
+            for end in range(2):
+                wx = small[j, 0] + end * small[j, 4] * small[j, 2] - x0
+                wy = small[j, 1] + end * small[j, 4] * small[j, 3] - y0
+                t = wx * cux + wy * cuy
+                tc = min(max(t, 0.0), chord)
+                cr = cux * wy - cuy * wx
+                f = t - tc
+                r = max(r, np.sqrt(cr * cr + f * f) + small[j, 5])
+        out[k, 0] = x0
+        out[k, 1] = y0
+        out[k, 2] = cux
+        out[k, 3] = cuy
+        out[k, 4] = chord
+        out[k, 5] = r * (1.0 + 1e-9) + 1e-9 * (1.0 + abs(x0) + abs(y0) + chord)
+
+
+def near_far_capsules(
+    ax: NDArrayFloat, ay: NDArrayFloat, ux: NDArrayFloat, uy: NDArrayFloat, length: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """The capsules of the runs of :data:`_CAP_NEAR` segments (:func:`run_capsules`) and of :data:`_CAP_FAR`
+    (merged from those: :func:`_merged_capsules`), (S, 6) each."""
+    f64 = np.float64
+    ax, ay, ux, uy, length = (np.ascontiguousarray(a, f64) for a in (ax, ay, ux, uy, length))
+    near = run_capsules(ax, ay, ux, uy, length, _CAP_NEAR)
+    far = np.empty_like(near)
+    _merged_capsules(ax, ay, ux, uy, length, near, _CAP_NEAR, _CAP_FAR, far)
+    return near, far
+
+
 def run_capsules(
     ax: NDArrayFloat, ay: NDArrayFloat, ux: NDArrayFloat, uy: NDArrayFloat, length: NDArrayFloat, run: int
 ) -> NDArrayFloat:
@@ -714,8 +768,7 @@ def segment_runs(
         whether g_lo and g_hi are both non-decreasing (then window membership is decided by value, see
         :func:`_project_in_window`).
     """
-    near = run_capsules(ax, ay, ux, uy, length, _CAP_NEAR)
-    far = run_capsules(ax, ay, ux, uy, length, _CAP_FAR)
+    near, far = near_far_capsules(ax, ay, ux, uy, length)
     g_lo = np.asarray(g_lo, np.float64)
     g_hi = np.asarray(g_hi, np.float64)
     by_value = bool(np.all(g_lo[1:] >= g_lo[:-1]) and np.all(g_hi[1:] >= g_hi[:-1]))
@@ -905,7 +958,7 @@ def lane_search(seg_a: NDArrayFloat, seg_u: NDArrayFloat, seg_len: NDArrayFloat,
     ux, uy = np.ascontiguousarray(seg_u[:, 0], f64), np.ascontiguousarray(seg_u[:, 1], f64)
     length = np.ascontiguousarray(seg_len, f64)
     caps = np.ascontiguousarray(
-        np.concatenate([run_capsules(ax, ay, ux, uy, length, _CAP_NEAR), run_capsules(ax, ay, ux, uy, length, _CAP_FAR)], axis=1)
+        np.concatenate(near_far_capsules(ax, ay, ux, uy, length), axis=1)
     )
     clear = np.full(ax.shape[0], -np.inf)
     off = np.asarray(seg_off, np.int64)

@@ -592,9 +592,16 @@ def test_run_capsules_hold_their_segments_and_are_thin_on_straight_runs() -> Non
     d = np.diff(xy, axis=0)
     length = np.hypot(d[:, 0], d[:, 1])
     ax, ay, ux, uy = xy[:-1, 0], xy[:-1, 1], d[:, 0] / length, d[:, 1] / length
-    for run in (4, 16):
-        cap = _kernels.run_capsules(ax, ay, ux, uy, length, run)
+    near, far = _kernels.near_far_capsules(ax, ay, ux, uy, length)  # the far ones merged from the near
+    merged_looser = 0
+    for run, cap in ((4, _kernels.run_capsules(ax, ay, ux, uy, length, 4)), (16, _kernels.run_capsules(ax, ay, ux, uy, length, 16)),
+                     (4, near), (16, far)):
         assert cap.shape == (59, 6)
+        if cap is far:
+            own = _kernels.run_capsules(ax, ay, ux, uy, length, 16)
+            np.testing.assert_array_equal(far[:, :5], own[:, :5])  # the same chords
+            assert (far[:, 5] >= own[:, 5]).all()  # a radius at least the segments' own
+            merged_looser = float(np.max(far[:, 5] - own[:, 5]))
         f = np.linspace(0, 1, 11)
         for k in range(59):
             seg = np.arange(k, min(k + run, 59))
@@ -603,6 +610,7 @@ def test_run_capsules_hold_their_segments_and_are_thin_on_straight_runs() -> Non
             t = np.clip(w @ cap[k, 2:4], 0, cap[k, 4])
             dist = np.hypot(*(w - t[:, None] * cap[k, 2:4]).T)
             assert dist.max() <= cap[k, 5], (run, k)
+    assert 0.0 < merged_looser <= float(near[:, 5].max()) * (1 + 1e-6) + 1e-6  # looser by a near radius at most
     line = np.stack([np.arange(20.0), np.zeros(20)], axis=1)
     cap = _kernels.run_capsules(line[:-1, 0], line[:-1, 1], np.ones(19), np.zeros(19), np.ones(19), 4)
     np.testing.assert_array_equal(cap[0, :5], [0.0, 0.0, 1.0, 0.0, 4.0])
