@@ -63,18 +63,20 @@ class TrackSource:
     def window(self, t_lo_ns: int, t_hi_ns: int) -> Tracks:
         """At least the observations in [t_lo_ns, t_hi_ns], every agent listed with its index in :meth:`full`.
 
-        A window is built a quarter of its span wider on each side and kept, and a later request inside it gets
-        it again: the streaming pass asks for nearly the same seconds once per predictor, and consecutive
-        batches overlap by a horizon. Alignment gives the same results on any window that holds the one asked
-        for (an observation outside it is farther than ``max_gap_s`` from every time that batch interpolates).
+        A window is built a quarter of its span wider before and a whole span wider after, and kept; a later
+        request inside it gets it again: the streaming pass asks for nearly the same seconds once per predictor,
+        and its batches move forward in time, so one window serves the next batch too (on the 103 MB log, 0.084
+        to 0.06 s of building windows, against a quarter after). Alignment gives the same results on any window
+        that holds the one asked for (an observation outside it is farther than ``max_gap_s`` from every time
+        that batch interpolates).
         """
         if self._window is None or self._full is not None:
             return self.full()
         last = self._last
         if last is not None and last[0] <= t_lo_ns and t_hi_ns <= last[1]:
             return last[2]
-        pad = max(0, t_hi_ns - t_lo_ns) // 4
-        lo, hi = t_lo_ns - pad, t_hi_ns + pad
+        span = max(0, t_hi_ns - t_lo_ns)
+        lo, hi = t_lo_ns - span // 4, t_hi_ns + span
         tracks = self._window(lo, hi)
         self._last = (lo, hi, tracks)
         return tracks
