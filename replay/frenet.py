@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import functools
 import os
 import threading
 import weakref
@@ -3011,7 +3012,7 @@ class FrenetResult:
     Attributes:
         pred_sd_m: (B, K, T, 2) predicted modes in (s, d); NaN for masked modes and NaN points.
         gt_sd_m: (B, T, 2) observed future in (s, d); NaN where ``gt_valid`` is False.
-        err_sd_m: (B, K, T, 2) signed errors ``pred_sd_m - gt_sd_m``.
+        err_sd_m: (B, K, T, 2) signed errors ``pred_sd_m - gt_sd_m`` (a property, computed on first use).
         route_id: (B,) int64 lane route of each instance, -1 for the instance's own path route.
         routes: the routes used (lane routes and per-instance path routes).
         s0_m: (B,) route s of the t0 position (add to s to get the route's own s, e.g. for :func:`to_xy`).
@@ -3021,7 +3022,6 @@ class FrenetResult:
 
     pred_sd_m: NDArrayFloat
     gt_sd_m: NDArrayFloat
-    err_sd_m: NDArrayFloat
     route_id: NDArrayInt
     routes: RouteSet
     s0_m: NDArrayFloat
@@ -3033,7 +3033,6 @@ class FrenetResult:
             raise ValueError(f"FrenetResult.pred_sd_m: expected shape (B, K, T, 2), got {self.pred_sd_m.shape}")
         for name, shape in (
             ("gt_sd_m", (b, t, 2)),
-            ("err_sd_m", (b, k, t, 2)),
             ("route_id", (b,)),
             ("s0_m", (b,)),
         ):
@@ -3042,6 +3041,12 @@ class FrenetResult:
                 raise ValueError(f"FrenetResult.{name}: expected shape {shape}, got {got}")
         if self.routes.num_instances != b:
             raise ValueError(f"FrenetResult.routes: expected {b} instances, got {self.routes.num_instances}")
+
+    @functools.cached_property
+    def err_sd_m(self) -> NDArrayFloat:
+        """(B, K, T, 2) signed errors ``pred_sd_m - gt_sd_m``, computed on first use (the streaming pass stores
+        the two and never needs it)."""
+        return self.pred_sd_m - self.gt_sd_m[:, None]
 
 
 def frenet_errors(
@@ -3155,11 +3160,9 @@ def frenet_errors(
     gt_sd[..., 0] -= s0[:, None]
     pred_sd[~mask] = np.nan
     gt_sd[~valid] = np.nan
-    err = pred_sd - gt_sd[:, None]
     return FrenetResult(
         pred_sd_m=pred_sd,
         gt_sd_m=gt_sd,
-        err_sd_m=err,
         route_id=routes.route_of_instance.copy(),
         routes=routes,
         s0_m=s0,

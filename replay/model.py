@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -457,7 +458,8 @@ class Aligned:
         scenario: (B,) int8 ``ScenarioClass`` codes.
         pred_sd_m: (B, K, T, 2) predicted modes in Frenet (s, d) along each instance's reference route.
         gt_sd_m: (B, T, 2) observed future in Frenet coordinates.
-        err_sd_m: (B, K, T, 2) signed errors ``pred_sd_m - gt_sd_m``.
+        err_sd_m: (B, K, T, 2) signed errors ``pred_sd_m - gt_sd_m`` (a property, computed on first use: the
+            streaming pass stores the two and derives the errors where it reads them back).
         route_id: (B,) int64 id of the reference route used (-1 for the mode or observed path).
     """
 
@@ -469,7 +471,6 @@ class Aligned:
     scenario: np.ndarray
     pred_sd_m: NDArrayFloat
     gt_sd_m: NDArrayFloat
-    err_sd_m: NDArrayFloat
     route_id: NDArrayInt = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     def __post_init__(self) -> None:
@@ -482,7 +483,11 @@ class Aligned:
         _check("Aligned.scenario", self.scenario, (b,), np.integer)
         _check("Aligned.pred_sd_m", self.pred_sd_m, (b, k, t, 2), np.floating)
         _check("Aligned.gt_sd_m", self.gt_sd_m, (b, t, 2), np.floating)
-        _check("Aligned.err_sd_m", self.err_sd_m, (b, k, t, 2), np.floating)
+
+    @functools.cached_property
+    def err_sd_m(self) -> NDArrayFloat:
+        """(B, K, T, 2) signed errors ``pred_sd_m - gt_sd_m``, computed on first use."""
+        return self.pred_sd_m - self.gt_sd_m[:, None]
 
     @property
     def num_instances(self) -> int:

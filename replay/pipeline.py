@@ -131,7 +131,6 @@ def align_batch(
         scenario=scenario,
         pred_sd_m=fr.pred_sd_m,
         gt_sd_m=fr.gt_sd_m,
-        err_sd_m=fr.err_sd_m,
         route_id=fr.route_id,
     )
     no_start = ~frenet.finite_xy(obs.start_xy_m) & (obs.completeness != Completeness.NO_FUTURE) & ~nonfinite

@@ -157,7 +157,7 @@ def test_a_directory_of_parts_with_different_k_reads_as_one_table_padded(tmp_pat
         )
         sd = rng.normal(size=(b, k, t, 2))
         return Aligned(batch, np.arange(b), rng.normal(size=(b, t, 2)), np.ones((b, t), bool), np.zeros(b, np.int64),
-                       np.zeros(b, np.int64), sd, np.zeros((b, t, 2)), sd, np.zeros(b, np.int64))
+                       np.zeros(b, np.int64), sd, np.zeros((b, t, 2)), np.zeros(b, np.int64))
 
     store = tmp_path / "p@1.arrow"
     store.mkdir()
