@@ -262,6 +262,42 @@ def run_circles(
     return cx, cy, r
 
 
+@_jit_inline
+def _run_chord(ax, ay, ux, uy, length, k, e):  # noqa: ANN001, ANN202
+    """The chord of segments k .. e: from k's start to e's end, as (x0, y0, unit x, unit y, length); a chord
+    shorter than 1e-9 m is the point at its start (unit x, length 0)."""
+    x0 = ax[k]
+    y0 = ay[k]
+    dx = ax[e] + length[e] * ux[e] - x0
+    dy = ay[e] + length[e] * uy[e] - y0
+    chord = np.sqrt(dx * dx + dy * dy)
+    if chord > 1e-9:
+        return x0, y0, dx / chord, dy / chord, chord
+    return x0, y0, 1.0, 0.0, 0.0
+
+
+@_jit_inline
+def _chord_dist2(px, py, x0, y0, cux, cuy, chord):  # noqa: ANN001, ANN202
+    """Squared distance from (px, py) to the chord from (x0, y0) along (cux, cuy) for ``chord``."""
+    wx = px - x0
+    wy = py - y0
+    t = wx * cux + wy * cuy
+    f = t - min(max(t, 0.0), chord)
+    cr = cux * wy - cuy * wx
+    return cr * cr + f * f
+
+
+@_jit_inline
+def _put_capsule(out, k, x0, y0, cux, cuy, chord, r):  # noqa: ANN001, ANN202
+    """Row k of a capsule table, the radius ``r`` rounded up by far more than the rounding of its points."""
+    out[k, 0] = x0
+    out[k, 1] = y0
+    out[k, 2] = cux
+    out[k, 3] = cuy
+    out[k, 4] = chord
+    out[k, 5] = r * (1.0 + 1e-9) + 1e-9 * (1.0 + abs(x0) + abs(y0) + chord)
+
+
 @_jit
 def _run_capsules(ax, ay, ux, uy, length, run, out):  # noqa: ANN001
     """Capsule of each run of ``run`` segments ``k .. k + run - 1`` (cut at the table's end): ``out[k]`` is the
@@ -277,34 +313,13 @@ def _run_capsules(ax, ay, ux, uy, length, run, out):  # noqa: ANN001
     n = ax.shape[0]
     for k in range(n):
         e = min(k + run, n) - 1
-        x0 = ax[k]
-        y0 = ay[k]
-        dx = ax[e] + length[e] * ux[e] - x0
-        dy = ay[e] + length[e] * uy[e] - y0
-        chord = np.sqrt(dx * dx + dy * dy)
-        cux = 1.0
-        cuy = 0.0
-        if chord > 1e-9:
-            cux = dx / chord
-            cuy = dy / chord
-        else:
-            chord = 0.0
+        x0, y0, cux, cuy, chord = _run_chord(ax, ay, ux, uy, length, k, e)
         r2 = 0.0
         for i in range(k, e + 1):
             for end in range(2):
-                wx = ax[i] + end * length[i] * ux[i] - x0
-                wy = ay[i] + end * length[i] * uy[i] - y0
-                t = wx * cux + wy * cuy
-                tc = min(max(t, 0.0), chord)
-                cr = cux * wy - cuy * wx
-                f = t - tc
-                r2 = max(r2, cr * cr + f * f)
-        out[k, 0] = x0
-        out[k, 1] = y0
-        out[k, 2] = cux
-        out[k, 3] = cuy
-        out[k, 4] = chord
-        out[k, 5] = np.sqrt(r2) * (1.0 + 1e-9) + 1e-9 * (1.0 + abs(x0) + abs(y0) + chord)
+                r2 = max(r2, _chord_dist2(ax[i] + end * length[i] * ux[i], ay[i] + end * length[i] * uy[i], x0, y0, cux,
+                                          cuy, chord))
+        _put_capsule(out, k, x0, y0, cux, cuy, chord, np.sqrt(r2))
 
 
 @_jit
@@ -318,34 +333,14 @@ def _merged_capsules(ax, ay, ux, uy, length, small, step, run, out):  # noqa: AN
     n = ax.shape[0]
     for k in range(n):
         e = min(k + run, n) - 1
-        x0 = ax[k]
-        y0 = ay[k]
-        dx = ax[e] + length[e] * ux[e] - x0
-        dy = ay[e] + length[e] * uy[e] - y0
-        chord = np.sqrt(dx * dx + dy * dy)
-        cux = 1.0
-        cuy = 0.0
-        if chord > 1e-9:
-            cux = dx / chord
-            cuy = dy / chord
-        else:
-            chord = 0.0
+        x0, y0, cux, cuy, chord = _run_chord(ax, ay, ux, uy, length, k, e)
         r = 0.0
         for j in range(k, e + 1, step):
             for end in range(2):
-                wx = small[j, 0] + end * small[j, 4] * small[j, 2] - x0
-                wy = small[j, 1] + end * small[j, 4] * small[j, 3] - y0
-                t = wx * cux + wy * cuy
-                tc = min(max(t, 0.0), chord)
-                cr = cux * wy - cuy * wx
-                f = t - tc
-                r = max(r, np.sqrt(cr * cr + f * f) + small[j, 5])
-        out[k, 0] = x0
-        out[k, 1] = y0
-        out[k, 2] = cux
-        out[k, 3] = cuy
-        out[k, 4] = chord
-        out[k, 5] = r * (1.0 + 1e-9) + 1e-9 * (1.0 + abs(x0) + abs(y0) + chord)
+                d2 = _chord_dist2(small[j, 0] + end * small[j, 4] * small[j, 2], small[j, 1] + end * small[j, 4] * small[j, 3],
+                                  x0, y0, cux, cuy, chord)
+                r = max(r, np.sqrt(d2) + small[j, 5])
+        _put_capsule(out, k, x0, y0, cux, cuy, chord, r)
 
 
 def near_far_capsules(
