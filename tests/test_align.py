@@ -273,3 +273,28 @@ def test_instances_without_a_start_are_dropped_counted_and_reported(tmp_path) ->
     [store] = res.stores.values()
     t0 = load_instances(store).t0_ns
     assert t_gap not in set(t0.tolist()) and t0.size == counts.total("complete") == 24
+
+
+def test_widening_a_column_mid_block_reads_only_its_filled_rows() -> None:
+    """A column widened to float64 in the middle of a block keeps its filled rows exactly and never reads the
+    unfilled rest (unwritten memory: casting signalling NaNs there raised numpy's invalid-value warning)."""
+    import warnings
+
+    from replay.io.row_blocks import RowBlocks
+
+    rows = RowBlocks({"t": ((), np.int64), "x": ((), np.float32)}, time_column="t")
+    first = rows.append(3)
+    first["t"][:] = [1, 2, 3]
+    first["x"][:] = [0.5, 1.5, 2.5]
+    rest = rows._cur["x"][3:]
+    rest.view(np.uint32)[:] = 0x7F800001  # signalling NaNs where nothing was written yet
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rows.widen("x", np.array([0.1]))  # not exact in float32
+    second = rows.append(1)
+    second["t"][:] = 4
+    second["x"][:] = 0.1
+    got = rows.select(0, 10)
+    assert got["x"].dtype == np.float64
+    np.testing.assert_array_equal(got["x"], [0.5, 1.5, 2.5, 0.1])
+    np.testing.assert_array_equal(got["t"], [1, 2, 3, 4])

@@ -145,8 +145,10 @@ class RowBlocks:
             return
         self._spec[name] = (shape, np.float64)
         self._full = [{**b, name: b[name].astype(np.float64)} for b in self._full]
-        if self._cur is not None:
-            self._cur[name] = self._cur[name].astype(np.float64)
+        if self._cur is not None:  # only its filled rows: the rest is unwritten memory (casting it could warn)
+            wide = np.empty(self._cur[name].shape, np.float64)
+            wide[: self._used] = self._cur[name][: self._used]
+            self._cur[name] = wide
 
     def append(self, n: int) -> dict[str, np.ndarray]:
         """Reserve ``n`` rows; returns a view per column to fill."""
