@@ -2173,7 +2173,7 @@ class _MapGeometry:
     route_cert: dict[tuple[int, ...], tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, float]] = dataclasses.field(
         default_factory=dict, compare=False, repr=False
     )
-    # Lane sequences' uncut polylines: lane tuple -> see _build_route. Bounded like route_cert.
+    # Lane sequences' uncut polylines: lane tuple -> see _sequence_polyline. Bounded like route_cert.
     route_xy: dict[tuple[int, ...], tuple[NDArrayFloat, ...]] = dataclasses.field(
         default_factory=dict, compare=False, repr=False
     )
@@ -2659,7 +2659,7 @@ def _follow_successors(
 def _sequence_polyline(lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt) -> tuple:
     """A lane sequence's uncut polyline, cached per sequence (``_MapGeometry.route_xy``): its vertices, step
     lengths, which steps are kept (longer than :data:`_MIN_SEGMENT_M`), where each lane starts, and (compiled
-    path) the kept polyline's clearances with each vertex's place in it (see :func:`_build_route`)."""
+    path) the kept polyline's clearances with each vertex's place in it (see :func:`_build_routes`)."""
     key = tuple(lanes.tolist())
     full = geo.route_xy.get(key)
     if full is None:
@@ -2685,55 +2685,9 @@ def _sequence_polyline(lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt) 
 def _build_route(
     lane_map: LaneMap, geo: _MapGeometry, lanes: NDArrayInt, cut_s: float
 ) -> Route | None:
-    """Polyline of a lane sequence starting ``cut_s`` into its first lane; None if degenerate.
-
-    The sequence's uncut polyline, its step lengths and where each lane starts are cached per lane sequence
-    (``_MapGeometry.route_xy``): the vertices past the cut and their steps are slices of them, the same numbers
-    as computing them afresh, reused by every batch that follows the sequence.
-    """
-    first = int(lanes[0])
-    o0, o1 = int(lane_map.centerline_offsets[first]), int(lane_map.centerline_offsets[first + 1])
-    if o1 - o0 < 2:
-        return _build_route_uncached(lane_map, geo, lanes, cut_s)
-    full_xy, full_step, full_keep, full_starts, full_clear = _sequence_polyline(lane_map, geo, lanes)
-    k, cx, cy, step0 = _cut_point(full_xy, geo.vertex_s[o0:o1], cut_s)
-    # The polyline: the cut point, then the first lane's vertices from k and the other lanes' (steps from k on).
-    m = full_xy.shape[0] - k  # vertices after the cut point
-    xy = np.empty((m + 1, 2))
-    xy[0] = cx, cy
-    xy[1:] = full_xy[k:]
-    step = np.empty(m)
-    step[0] = step0
-    step[1:] = full_step[k:]
-    s_full = np.empty(m + 1)
-    s_full[0] = 0.0
-    np.cumsum(step, out=s_full[1:])
-    keep = np.empty(m + 1, dtype=bool)
-    keep[0] = True
-    keep[1] = step0 > _MIN_SEGMENT_M
-    keep[2:] = full_keep[k:]
-    kept = int(np.count_nonzero(keep))
-    if kept < 2:
-        return None
-    starts = full_starts - (k - 1)
-    starts[0] = 0
-    lane_s = s_full[starts]
-    lane_s[0] = -float(cut_s)
-    if kept < m + 1:
-        xy, s_full = xy[keep], s_full[keep]
-    clear = None
-    if full_clear is not None:
-        # The route's vertices past the cut are the kept polyline's from its vertex pos on, so its segment i is
-        # that polyline's segment pos - 1 + i (the first: a part of it).
-        v_clear, v_index, v_kept = full_clear
-        if not keep[1]:
-            clear = v_clear[v_index[k] :]
-        elif v_kept[k]:
-            clear = v_clear[v_index[k] - 1 :]
-        if clear is not None and clear.shape[0] != kept - 1:
-            clear = None
-    return Route(xy_m=xy, s_m=s_full, lane_index=np.asarray(lanes, np.int64).copy(), lane_s_start_m=lane_s,
-                 clearance_m=clear)
+    """Polyline of a lane sequence starting ``cut_s`` into its first lane; None if degenerate: one route of
+    :func:`_build_routes`."""
+    return _build_routes(lane_map, geo, np.asarray(lanes, np.int64)[None], np.array([float(cut_s)]))[0]
 
 
 def _cut_point(full_xy: NDArrayFloat, vs: NDArrayFloat, cut_s: float) -> tuple[int, float, float, float]:
@@ -2755,10 +2709,17 @@ def _cut_point(full_xy: NDArrayFloat, vs: NDArrayFloat, cut_s: float) -> tuple[i
 
 
 def _build_routes(lane_map: LaneMap, geo: _MapGeometry, seqs: NDArrayInt, cut_s: NDArrayFloat) -> list[Route | None]:
-    """``[_build_route(lane_map, geo, lanes, cut) for each row of seqs]`` (rows: lane sequences padded with -1),
-    the same numbers, with the polylines of all the rows assembled at once: their vertices, steps and kept
-    vertices in one array each, the arc lengths by one cumulative sum over a (rows, steps) grid (row by row in
-    order, as one row's cumsum), instead of a dozen small numpy calls per route."""
+    """The route of each row of ``seqs`` (lane sequences padded with -1): the sequence's polyline from ``cut_s``
+    into its first lane on (None if fewer than two distinct vertices remain).
+
+    Each sequence's uncut polyline, its steps and where each lane starts are cached per sequence
+    (:func:`_sequence_polyline`): a route's vertices past the cut are slices of it, the same numbers as building
+    it afresh (:func:`_build_route_uncached`, which first lanes of fewer than two vertices use). The rows are
+    assembled at once: their vertices, steps and kept vertices in one array each, the arc lengths by one
+    cumulative sum over a (rows, steps) grid (row by row in order, as one row's cumsum), instead of a dozen
+    small numpy calls per route. With the compiled kernels a route also carries its clearances, the slice of its
+    sequence's that its segments have: the route's vertices past the cut are the kept polyline's from vertex
+    k's place in it on, and its first segment is a part of that polyline's segment there."""
     n = seqs.shape[0]
     out: list[Route | None] = [None] * n
     rows, parts = [], []
@@ -2818,7 +2779,7 @@ def _build_routes(lane_map: LaneMap, geo: _MapGeometry, seqs: NDArrayInt, cut_s:
         if n_kept < 2:
             continue
         clear = None
-        if full[4] is not None:  # the route's segments are the kept polyline's from vertex k on (see _build_route)
+        if full[4] is not None:  # the route's segments are the kept polyline's from vertex k on
             v_clear, v_index, v_kept = full[4]
             if not step0 > _MIN_SEGMENT_M:
                 clear = v_clear[v_index[k] :]

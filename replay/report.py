@@ -46,6 +46,8 @@ def print_inspection(ins: Inspection) -> None:
 
 def print_alignment(result) -> None:
     """Print instance counts per predictor and scenario class."""
+    from replay.pipeline import Counts  # noqa: PLC0415 - the pass's module, loaded when its result is printed
+
     c0 = result.contents
     lanes = c0.lane_map.num_lanes if c0.lane_map is not None else 0
     click.echo(
@@ -53,13 +55,12 @@ def print_alignment(result) -> None:
         f"(classes from {result.scenario_source})"
     )
     rows = []
-    kinds = type(next(iter(result.counts.values()))).KINDS if result.counts else ()
     for key in sorted(result.counts):
         c = result.counts[key]
         for label in (*SCENARIO_LABELS, "all"):
-            vals = [c.total(k) if label == "all" else getattr(c, k)[label] for k in kinds]
+            vals = [c.total(k) if label == "all" else getattr(c, k)[label] for k in Counts.KINDS]
             rows.append([key, label, *(str(v) for v in vals)])
-    click.echo(_table(["predictor", "scenario", *kinds], rows))
+    click.echo(_table(["predictor", "scenario", *Counts.KINDS], rows))
 
 
 def _fmt(x: float, digits: int = 3) -> str:

@@ -785,10 +785,11 @@ def test_unique_rows_is_numpys_unique_of_rows() -> None:
 
 
 @pytest.mark.parametrize("kernels", [False, True], ids=["numpy", "compiled"])
-def test_routes_built_together_equal_one_by_one(kernels: bool) -> None:
-    """select_routes builds a batch's routes together (_build_routes): the same vertices, arc lengths, lane
-    starts and clearances, bit for bit, as one route at a time; cuts inside a segment, exactly at a vertex (a
-    zero first step, dropped), at 0 and past the first lane's end."""
+def test_routes_built_together_equal_routes_built_afresh(kernels: bool) -> None:
+    """select_routes builds a batch's routes together from cached sequence polylines (_build_routes): the same
+    vertices, arc lengths and lane starts, bit for bit, as a route built afresh from the lanes' centerlines;
+    cuts inside a segment, exactly at a vertex (a zero first step, dropped), at 0 and past the first lane's end.
+    The compiled path's clearances are held to the segments' distances in test_kernels."""
     if kernels and not _kernels.HAVE_NUMBA:
         pytest.skip("numba is not installed")
     prev = _kernels.set_enabled(kernels)
@@ -805,18 +806,18 @@ def test_routes_built_together_equal_one_by_one(kernels: bool) -> None:
                          geo.vertex_s[m.centerline_offsets[rows[:, 0]] + 2]):  # the last: exactly at a vertex
                 got = frenet._build_routes(m, geo, rows, cuts)
                 for row, cut, g in zip(rows, cuts, got):
-                    want = frenet._build_route(m, geo, row[row >= 0], float(cut))
+                    want = frenet._build_route_uncached(m, geo, row[row >= 0], float(cut))
                     assert (want is None) == (g is None)
                     if want is None:  # fewer than two vertices past the cut
                         continue
                     built += 1
-                    for name in ("xy_m", "s_m", "lane_index", "lane_s_start_m", "clearance_m"):
+                    for name in ("xy_m", "s_m", "lane_index", "lane_s_start_m"):
                         a, b = getattr(want, name), getattr(g, name)
-                        if a is None or b is None:
-                            assert a is None and b is None, name
-                        else:
-                            assert a.dtype == b.dtype and a.shape == b.shape, name
-                            assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), (name, row, cut)
+                        assert a.dtype == b.dtype and a.shape == b.shape, name
+                        assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), (name, row, cut)
+                    assert (g.clearance_m is not None) == kernels
+                    if kernels:
+                        assert g.clearance_m.shape == (g.xy_m.shape[0] - 1,)
     finally:
         _kernels.set_enabled(prev)
     assert built >= 30

@@ -193,6 +193,13 @@ def test_route_clearances_are_used_and_keep_the_search_exact() -> None:
     clear = [r.clearance_m for r in got.routes.routes]
     assert clear and all(c is not None and c.shape == (r.xy_m.shape[0] - 1,) for c, r in zip(clear, got.routes.routes))
     assert max(float(np.max(c)) for c in clear) > 1.0
+    # Each route's clearances (slices of its lane sequence's, the first segment cut) bound its segments' own
+    # distances to the segments more than four away (sampled upper bounds, within 1e-3 m).
+    for route, c in zip(got.routes.routes[:6], clear):
+        n = c.shape[0]
+        far = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :]) > _kernels._CAP_NEAR
+        bound = np.where(far, _segment_distances(route.xy_m), np.inf).min(axis=1)
+        assert (c <= bound + 1e-9).all()
     for name in ("pred_sd_m", "gt_sd_m"):
         _assert_same(getattr(ref, name), getattr(got, name), name=name)
     seg, row = got.routes._segments()
