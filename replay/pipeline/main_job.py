@@ -22,6 +22,7 @@ from replay import __version__
 from replay.config import ReadConfig, to_jsonable
 from replay.errors import InputError, OutputError
 from replay.calibration import CalibrationFile
+from replay.calibration.online import OnlineConfig
 from replay.io.calibration_file import load_calibration, save_calibration
 from replay.pipeline.evaluate import CalibrationConfig
 from replay.io.mcap.source import ReadReport
@@ -54,6 +55,7 @@ class MainJobOptions:
     scene_tolerance_m: float = 0.05
     band_modes: int | None = 1
     profile: bool = False  # print each stage's wall time and peak RSS on stderr at the end
+    online: OnlineConfig | None = None  # --calibrator online: the rule (None: the offline calibration alone)
 
 
 def output_paths(log: Path, out_dir: Path) -> dict[str, Path]:
@@ -77,6 +79,7 @@ def job_config(opts: MainJobOptions) -> dict:
         "frame_stride": opts.frame_stride,
         "scene_tolerance_m": opts.scene_tolerance_m,
         "band_modes": opts.band_modes,
+        "online": to_jsonable(opts.online) if opts.online is not None else None,
         "tool_version": __version__,
     }
 
@@ -184,10 +187,20 @@ def _main_job(opts: MainJobOptions, job: JobStages, clock: StageClock) -> RunRes
         with job.stage_of("the streaming pass (align + frenet)"):
             result = run(opts.log, opts.read, opts.calibration, opts.risk, saved=saved, work_dir=work,
                          on_aligned=aligned, clock=clock)
+        if opts.online is not None:
+            with job.stage_of("the online calibration"), clock.stage("online calibration", total=1, unit="run") as advance:
+                from replay.pipeline.online import run_online
+
+                run_online(result, opts.online, saved)
+                advance(1)
         with job.stage_of("the tables"):
             print_alignment(result.alignment)
             print_calibration_tables(result.evaluations, delta=opts.calibration.delta)
             print_critical_tables(result.evaluations)
+            if opts.online is not None:
+                from replay.export.online import print_online_tables
+
+                print_online_tables({k: e.online for k, e in result.evaluations.items()})
         alpha = opts.display_alpha if opts.display_alpha is not None else display_alpha(opts.calibration.alphas if saved is None else next(iter(result.evaluations.values())).calibration.alphas)
         config = job_config(opts)
         protect = (opts.log,)

@@ -6,7 +6,7 @@ and its predictions are drawn on ``/uq/scene`` as grey dashed modes labelled wit
 band is drawn in the fallback colour and labelled ``fallback, no guarantee``.
 
 ``/uq/intervals`` keeps the exact radii (float32, once per class present in the frame: every agent of a class
-has the same); ``/uq/scene`` draws them simplified (:mod:`replay.export.mcap.strips`). The scene's points are
+has the same; under ``--calibrator online`` the radii in force at the frame, with the rule as ``calibrator``); ``/uq/scene`` draws them simplified (:mod:`replay.export.mcap.strips`). The scene's points are
 written by :func:`replay.export.mcap.pointjson.strips_json` for the whole frame at once; what varies per agent
 (its id, the label of an uncalibrated or fallback prediction) is put together from byte templates.
 """
@@ -37,6 +37,18 @@ class _ScenarioFacts:
     status: str
     guarantee: str
     reason: str | None  # why there is no band (uncalibrated), the fallback label, or None
+    calibrator: str  # offline-<method> or online-<rule>
+
+
+def _online_facts(online, alpha: float) -> list[_ScenarioFacts]:  # noqa: ANN001 - an OnlineEvaluation
+    """Per class, what an instance with online radii says: the rule, its guarantee, and the reason of a region
+    that is the whole plane (drawn without a band)."""
+    out = []
+    for lbl in SCENARIO_LABELS:
+        cell = online.cells[(lbl, float(alpha))]
+        out.append(_ScenarioFacts(lbl, "ok", cell.guarantee, f"{cell.calibrator}: the region in force is the whole plane",
+                                  cell.calibrator))
+    return out
 
 
 def _kv(key: str, value: str) -> bytes:
@@ -74,7 +86,12 @@ class FrameEncoder:
         self.alpha = float(alpha)
         self.style = style
         cells = [cell_facts(evaluation, lbl, alpha, delta) for lbl in SCENARIO_LABELS]
-        self._facts = [_ScenarioFacts(c.scenario, c.status, c.guarantee, c.reason or None) for c in cells]
+        offline = f"offline-{cal.method.value}"
+        self._facts = [_ScenarioFacts(c.scenario, c.status, c.guarantee, c.reason or None, offline) for c in cells]
+        # --calibrator online: the instances it scored have its radii in force at t0 (the same for a class's agents)
+        online = evaluation.online
+        self._online = None if online is None else _online_facts(online, alpha)
+        method = cal.method.value if online is None else online.config.label
         common = {
             "predictor": evaluation.predictor,
             "prediction_topic": prediction_topic,
@@ -85,23 +102,38 @@ class FrameEncoder:
             "first_step": int(first_step),
             "coverage_target": evaluation.coverage_target.value,
         }
-        self._iv_common = orjson.dumps({**common, "method": cal.method.value})[1:-1]  # without the braces
+        self._iv_common = orjson.dumps({**common, "method": method})[1:-1]  # without the braces
         self._cp_common = orjson.dumps(common)[1:-1]
         self._lifetime = orjson.dumps(_time(lifetime_ns))
         self._tpl = _SceneTemplates(style)
         self._pred_json = orjson.dumps(self.predictor)
-        self._iv_scenario: dict[int, bytes] = {}  # per class: its entry in /uq/intervals' "scenarios"
-        self._meta: dict[int, bytes] = {}  # per class: the entity metadata after the agent and t0
-        self._iv_agent: dict[int, bytes] = {}  # per class: an agent's fields in /uq/intervals after its id
-        self._cp_agent: dict[int, bytes] = {}  # per class: an agent's fields in /uq/critical_points after its id
+        # Keyed by class code, or (under --calibrator online) code + 4 * (online, finite) kind: see _key.
+        self._iv_scenario: dict[int, bytes] = {}  # its entry in /uq/intervals' "scenarios" (offline: once per class)
+        self._meta: dict[int, bytes] = {}  # the entity metadata after the agent and t0
+        self._iv_agent: dict[int, bytes] = {}  # an agent's fields in /uq/intervals after its id
+        self._cp_agent: dict[int, bytes] = {}  # an agent's fields in /uq/critical_points after its id
         self._has_critical: dict[int, bool] = {}
         self._pred_esc = orjson.dumps(self.predictor)[1:-1]
         self.points_exact = 0
         self.points_drawn = 0
 
-    def _scenario(self, code: int, f: AnnotatedBatch, i: int) -> None:
+    def _keys(self, f: AnnotatedBatch) -> list[int]:
+        """Per agent, the key of its cached bytes: its class, and under the online calibrator whether its radii are
+        the online ones and finite (their values change per frame; the rest is fixed by the kind)."""
+        codes = f.scenario.astype(np.int64)
+        if self._online is None:
+            return codes.tolist()
+        kind = np.where(f.online, np.where(f.uncalibrated, 2, 1), 0)
+        return (codes + len(SCENARIO_LABELS) * kind).tolist()
+
+    def _facts_of(self, key: int) -> _ScenarioFacts:
+        code, kind = key % len(SCENARIO_LABELS), key // len(SCENARIO_LABELS)
+        return self._facts[code] if kind == 0 else self._online[code]
+
+    def _scenario(self, key: int, f: AnnotatedBatch, i: int) -> None:
         """The per-class bytes, from the class's first agent (every agent of a class has its radii and step)."""
-        facts = self._facts[code]
+        facts = self._facts_of(key)
+        online = key >= len(SCENARIO_LABELS)
         finite = not bool(f.uncalibrated[i])
         step = int(f.critical_step[i])
         time_s = float(f.critical_time_s[i]) if step >= 0 else None
@@ -111,19 +143,22 @@ class FrameEncoder:
             "guarantee": facts.guarantee,
             "fallback": fallback,
             "finite": finite,
-            "reason": facts.reason,
+            "reason": None if online and finite else facts.reason,
+            "calibrator": facts.calibrator,
             "critical_step": step if step >= 0 else None,
             "critical_time_s": time_s,
             "q_s_m": pack(f.q_s_m[i]) if finite else None,
             "q_d_m": pack(f.q_d_m[i]) if finite else None,
         }
-        self._iv_scenario[code] = orjson.dumps({facts.label: entry})[1:-1]
+        self._iv_scenario[key] = orjson.dumps({facts.label: entry})[1:-1]
+        if key in self._meta:  # the online radii of a new frame: the rest is the kind's
+            return
         label = orjson.dumps(facts.label)
-        self._iv_agent[code] = b',"scenario":' + label + b',"num_modes":'
-        self._cp_agent[code] = (b',"scenario":' + label + b',"critical_step":' + orjson.dumps(entry["critical_step"])
+        self._iv_agent[key] = b',"scenario":' + label + b',"num_modes":'
+        self._cp_agent[key] = (b',"scenario":' + label + b',"critical_step":' + orjson.dumps(entry["critical_step"])
                                 + b',"critical_time_s":' + orjson.dumps(time_s) + b',"critical_xy_m":')
-        self._has_critical[code] = step >= 0
-        self._meta[code] = b",".join([
+        self._has_critical[key] = step >= 0
+        self._meta[key] = b",".join([
             _kv("scenario", facts.label),
             _kv("alpha", repr(self.alpha)),
             _kv("critical_step", str(step) if step >= 0 else "none"),
@@ -132,7 +167,7 @@ class FrameEncoder:
             _kv("guarantee", facts.guarantee),
             _kv("fallback", "true" if fallback else "false"),
             _kv("interval_finite", "true" if finite else "false"),
-            _kv("reason", facts.reason or ""),
+            _kv("reason", "" if online and finite else (facts.reason or "")),
         ])
 
     def encode(self, f: AnnotatedBatch, scene: bool = True) -> tuple[bytes, bytes, bytes | None]:
@@ -158,10 +193,10 @@ class FrameEncoder:
     def _tables(self, f: AnnotatedBatch) -> tuple[bytes, bytes]:
         """The intervals and critical points messages of one frame."""
         t0 = int(f.t0_ns[0])
-        codes = f.scenario.tolist()
+        codes = self._keys(f)
         present = sorted(set(codes))
         for c in present:
-            if c not in self._iv_scenario:
+            if c not in self._iv_scenario or c >= len(SCENARIO_LABELS):  # online radii: those in force at this frame
                 self._scenario(c, f, codes.index(c))
         ids = _escaped(f.agent_id)
         num_modes = [str(k).encode() for k in f.mode_mask.sum(axis=1).tolist()]
@@ -220,7 +255,7 @@ class FrameEncoder:
         style, tpl, tol = self.style, self._tpl, self.style.tolerance
         t0 = int(f.t0_ns[0])
         ids = _escaped(f.agent_id)
-        codes = f.scenario.tolist()
+        codes = self._keys(f)
         head = b'{"timestamp":' + orjson.dumps(_time(t0)) + b',"frame_id":"map","id":"' + self._pred_esc + b"/"
         mid = (b'","lifetime":' + self._lifetime + b',"frame_locked":false,"metadata":[{"key":"predictor","value":'
                + self._pred_json + b'},{"key":"agent","value":"')
@@ -233,7 +268,7 @@ class FrameEncoder:
             for i in labelled:
                 if f.uncalibrated[i]:
                     x, y = (float(v) for v in first_xy[i, 0])
-                    label = tpl.label(x, y, self._facts[codes[i]].reason or "uncalibrated", style.label_rgba)
+                    label = tpl.label(x, y, self._facts_of(codes[i]).reason or "uncalibrated", style.label_rgba)
                 else:
                     x, y = (float(v) for v in first_xy[i, -1])
                     label = tpl.label(x, y, FALLBACK_LABEL, style.fallback_band_rgba)
