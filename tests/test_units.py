@@ -222,7 +222,9 @@ def test_coverage_interval_shrinks_with_more_units(coverage):
         [0.75, 1.0, 0.0, 1.0] if coverage is Coverage.INSTANCE else [0.0, 1.0, 0.0, 1.0], 25
     )
     se = per_unit.std() / math.sqrt(per_unit.size)
-    assert width_big == pytest.approx(2 * 1.96 * se, rel=0.15)
+    # at least the bootstrap's +-1.96 standard errors of the mean over units (the hull holds it); Clopper-Pearson
+    # on 0/1 values is about as wide, the betting interval of fractions (valid for any law on [0, 1]) wider
+    assert 0.85 * 2 * 1.96 * se <= width_big <= (1.15 if coverage is Coverage.AGENT else 1.5) * 2 * 1.96 * se
 
 
 def test_estimate_coverage_of_no_unit_is_nan():

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from replay.calibration.intervals import Coverage
+from replay.calibration.mean_ci import betting_interval, clopper_pearson
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 
@@ -88,14 +89,17 @@ def unit_coverage(covered: NDArrayBool, units: np.ndarray) -> tuple[NDArrayFloat
 
 @dataclass(frozen=True)
 class CoverageEstimate:
-    """Realized coverage on held-out units, with a cluster-bootstrap interval over the units.
+    """Realized coverage on held-out units, with a 95 % interval over the units.
 
     coverage: the quantity the guarantee is about (mean per-unit fraction for ``INSTANCE``, fraction of fully
         covered units for ``AGENT``).
     instance_coverage: instance-weighted (every prediction counts once).
     agent_coverage: fraction of units all of whose predictions are covered.
-    ci_95: (lo, hi) percentile interval of ``coverage`` from resampling the test units with replacement; NaN with
-        fewer than two test units (a resample of one unit is that unit: no spread to show).
+    ci_95: (lo, hi) the hull of two intervals for ``coverage``: the percentile interval from resampling the test
+        units with replacement (the cluster bootstrap), and an exact one that holds for any number of units
+        (:mod:`replay.calibration.mean_ci`: Clopper-Pearson on the covered units for ``AGENT``, the betting
+        interval of the per-unit fractions for ``INSTANCE``), so that few units, all covered, do not give [1, 1].
+        NaN with fewer than two test units.
     """
 
     coverage: float
@@ -110,7 +114,8 @@ class CoverageEstimate:
 def estimate_coverage(
     covered: NDArrayBool, units: np.ndarray, coverage: Coverage, rng: np.random.Generator, n_boot: int = 2000
 ) -> CoverageEstimate:
-    """Coverage of the held-out instances ``covered`` (grouped by ``units``), with its 95 % cluster bootstrap.
+    """Coverage of the held-out instances ``covered`` (grouped by ``units``), with its 95 % interval: the hull of the
+    cluster bootstrap's percentile interval and the exact interval of the per-unit values (see ``CoverageEstimate``).
 
     Examples:
         >>> est = estimate_coverage(np.array([1, 1, 0, 1, 1, 1], bool), np.array([1, 1, 2, 2, 3, 3]),
@@ -137,7 +142,10 @@ def estimate_coverage(
         hi = min(n_boot, lo + block)
         idx = rng.integers(0, n_units, size=(hi - lo, n_units))
         means[lo:hi] = per_unit[idx].mean(axis=1)
-    ci = (float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975)))
+    # the bootstrap alone collapses on few units (every one covered: [1, 1]); the exact interval holds for any n
+    exact = (clopper_pearson(int(whole.sum()), n_units) if Coverage(coverage) is Coverage.AGENT
+             else betting_interval(per_unit))
+    ci = (min(float(np.quantile(means, 0.025)), exact[0]), max(float(np.quantile(means, 0.975)), exact[1]))
     return CoverageEstimate(
         coverage=point,
         instance_coverage=float(cov.mean()),
