@@ -8,7 +8,8 @@ The drives are ``uqreplay simulate --seed N --duration-s 60`` for N = 1..LOGS, c
 folder, so a rerun reuses every partition. Then, per cell:
 
 - the fleet's status and guarantee (``ok`` under the marginal guarantee needs 1/alpha - 1 units in D2), its D2
-  units, held-out coverage and the cluster-bootstrap 95 % interval of that coverage over the held-out units;
+  units, held-out coverage and its 95 % interval over the held-out units (``coverage_ci_95``: the cluster
+  bootstrap hulled with an exact interval, docs/method.md);
 - each log calibrated alone from the same dataset (split by agent within the log, as ``uqreplay LOG`` does): how
   many logs draw a band in the cell at all, and the narrowest interval among them;
 - whether the fleet's interval is narrower than every single log's.

@@ -52,7 +52,8 @@ class Cell:
             None for an ``ok`` cell (nothing is missing).
         coverage: the held-out quantity the guarantee is about (None where no band or no test instance).
         instance_coverage, agent_coverage: instance-weighted and per-unit ("all predictions covered").
-        coverage_ci_95: (lo, hi) cluster-bootstrap interval of ``coverage`` over the test units, or None.
+        coverage_ci_95: (lo, hi) 95 % interval of ``coverage`` over the test units (the cluster bootstrap's hulled with
+            an exact one, :func:`replay.calibration.units.estimate_coverage`), or None.
         repeats: over ``--repeats`` splits, what one split can do (None without repeats).
     """
 

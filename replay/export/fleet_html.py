@@ -4,7 +4,7 @@ Rendered from the fleet summary document (``fleet.summary.json``, :mod:`replay.f
 
 - a header: the logs processed, reused and failed, and the unit of the guarantee in a sentence;
 - per predictor, one table per alpha: per scenario class the coverage the guarantee is about with its
-  cluster-bootstrap 95 % interval over the test units (logs, with logs as units) against the target, the status,
+  95 % interval over the test units (cluster bootstrap and exact) (logs, with logs as units) against the target, the status,
   the mean box and union areas, the critical times (both, longitudinal, lateral), the held-out instances and units;
 - the logs: per log its status, complete instances and held-out pooled coverage per predictor, warnings, time
   and worker;

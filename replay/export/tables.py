@@ -102,7 +102,7 @@ def _guarantee(cell) -> str:  # noqa: ANN001
 
 def print_calibration_tables(evaluations, delta: float | None = None) -> None:
     """Per predictor, one row per scenario and alpha: the held-out coverage the guarantee is about with its
-    95 % cluster-bootstrap interval, instance- and agent-weighted coverage, mean box area, the calibration and
+    95 % interval over the test units (cluster bootstrap and exact), instance- and agent-weighted coverage, mean box area, the calibration and
     test units, the guarantee, and a note for cells short of units (with the units needed for the marginal and
     the PAC guarantee) or drawn from the pooled radii. ``-`` marks what does not exist (no band, no held-out
     instance). With ``--repeats`` a column gives the mean and 5-95 % range of the coverage over the splits where

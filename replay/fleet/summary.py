@@ -4,7 +4,8 @@ The ``predictors → scenarios → alphas`` cells are those of a log's ``summary
 (:func:`replay.export.summary.predictor_summary`), computed on the fleet's held-out units with the instance counts
 of every log added up, and with three more keys: ``coverage`` (the quantity the guarantee is about: mean over test
 units of each unit's covered fraction, or the fraction of fully covered units with ``--coverage agent``),
-``coverage_ci_95`` (its cluster-bootstrap interval over the test units: logs, with logs as units) and
+``coverage_ci_95`` (its 95 % interval over the test units, logs with logs as units: the cluster bootstrap's
+hulled with an exact one) and
 ``n_units_test``. Beside them: ``logs`` (``processed``, ``reused``, ``failed``, ``total``), ``per_log`` (one
 entry per log, in the order of the ids: status, reason of a failure, content hash, complete instances and held-out
 pooled coverage per predictor, warnings, seconds and worker), ``failures`` and ``guarantee`` (the unit of the split

@@ -37,9 +37,10 @@ def calibration_markdown(key: str, evaluation: Evaluation, display_alpha: float,
     lines = [
         f"# {key}: calibration ({cal.method.value}, {evaluation.coverage_target.value} coverage)",
         "",
-        "Coverage is held-out, the quantity the guarantee is about, with its 95 % cluster-bootstrap interval over "
-        "the test units. `-`: none (no band, or no held-out instance). Uncalibrated cells are drawn as grey "
-        "dashed modes without a band; fallback bands are violet.",
+        "Coverage is held-out, the quantity the guarantee is about, with its 95 % interval over the test units "
+        "(the hull of the cluster bootstrap and an exact interval, valid for few units). `-`: none (no band, or no "
+        "held-out instance). Uncalibrated cells are drawn as grey dashed modes without a band; fallback bands are "
+        "violet.",
         "",
         "| scenario | target | status | guarantee | coverage [95 % CI] | instance | agent | units cal/test | note |",
         "|---|---|---|---|---|---|---|---|---|",
