@@ -107,9 +107,9 @@ class IntervalMetrics:
     ``coverage`` is the quantity the guarantee is about: under ``Coverage.INSTANCE`` the mean over test units of
     the fraction of each unit's predictions covered, under ``Coverage.AGENT`` the fraction of test units all of
     whose predictions are covered. ``instance_coverage`` weighs every prediction once; ``agent_coverage`` is the
-    fraction of fully covered units. ``coverage_ci_95`` is a percentile interval of ``coverage`` from resampling
-    the test units. All are None where no band is drawn (an insufficient class without ``fallback``) or there is
-    no test instance.
+    fraction of fully covered units. ``coverage_ci_95`` is a 95 % interval of ``coverage`` over the test units (the
+    cluster bootstrap's hulled with an exact one: ``replay.calibration.units.estimate_coverage``). All are None
+    where no band is drawn (an insufficient class without ``fallback``) or there is no test instance.
     """
 
     n_test: int
