@@ -13,7 +13,7 @@ from replay.typing import NDArrayFloat
 
 
 _THREADS = max(1, min(2, os.cpu_count() or 1))  # the kernel releases the GIL: rows are split over the cores
-_MIN_ROWS_PER_THREAD = 256
+_MIN_ROWS_PER_THREAD = 16  # an instance is K x T x A areas (about 0.1 ms at K = 6, T = 80, A = 6): 16 rows outweigh a thread hand-off
 _POOL: list[ThreadPoolExecutor] = []
 
 
@@ -48,17 +48,20 @@ def _argsort_small(values, n, order):  # noqa: ANN001, ANN202
 def _merge_edges(centre, order, n, half, edges, pos_lo, pos_hi):  # noqa: ANN001, ANN202
     """The 2n edges ``centre -/+ half`` of n boxes of one width, sorted: the lower edges and the upper edges are each
     in the order of the centres, so their places in the sorted edges are a merge's (a lower edge before an upper
-    one it equals), counted without branches (the values a sort of all 2n gives). Records where each box's lower
-    and upper edge went."""
+    one it equals). Box r's lower edge has r lower edges before it and the upper edges below it (``c + half <
+    lo_r``); its upper edge has r upper edges before it and the lower edges at or below it (``c - half <= hi_r``).
+    Both counts only grow with r (the edges are sorted), so each is one pointer advanced over the n boxes: the
+    counts, and so the positions and the sorted edges, a sort of all 2n gives. Records where each box's lower and
+    upper edge went."""
+    before_lo = 0
+    before_hi = 0
     for r in range(n):
         lo_r = centre[order[r]] - half
         hi_r = centre[order[r]] + half
-        before_lo = 0
-        before_hi = 0
-        for j in range(n):
-            c = centre[order[j]]
-            before_lo += (c + half) < lo_r
-            before_hi += (c - half) <= hi_r
+        while before_lo < n and (centre[order[before_lo]] + half) < lo_r:
+            before_lo += 1
+        while before_hi < n and (centre[order[before_hi]] - half) <= hi_r:
+            before_hi += 1
         pos_lo[order[r]] = r + before_lo
         pos_hi[order[r]] = r + before_hi
         edges[r + before_lo] = lo_r
