@@ -279,6 +279,7 @@ def calibrate_scenarios(
     delta: float = 0.1,
     fallback: bool = False,
     seed: int = 0,
+    scores: tuple[NDArrayFloat, NDArrayFloat | None] | None = None,
 ) -> dict[tuple[str, float], Interval]:
     """Calibrate every scenario and the pooled ``all`` at every alpha (Mondrian conformal), ranking units.
 
@@ -312,6 +313,10 @@ def calibrate_scenarios(
         delta: the PAC level.
         fallback: give insufficient scenarios the pooled radii (without a guarantee).
         seed: seeds the draw of one instance per unit (``Coverage.INSTANCE``), per scenario.
+        scores: the per-instance scores of the D1 and the D2 rows, (n1, T, 2) and (n2, T, 2) float64 (D2's None for
+            copula), as ``_instance_scores`` gives them, from a pass over those rows that has checked them (the
+            evaluation's best-mode pass, which the discriminator reads too); the rows are then not read again
+            for them. None: checked and scored here.
 
     Returns:
         ``{(scenario_name, alpha): Interval}`` with ``"all"`` first, then scenarios in code order.
@@ -354,8 +359,12 @@ def calibrate_scenarios(
         raise CalibrationError("alphas is empty")
     if guarantee is Guarantee.NONE:
         raise CalibrationError("ask for a marginal or a pac guarantee")
-    _check_err_mask(err, mask, "err_d1", rows=d1)
-    _check_err_mask(err, mask, "err_d2", rows=d2)
+    if scores is None:
+        _check_err_mask(err, mask, "err_d1", rows=d1)
+        _check_err_mask(err, mask, "err_d2", rows=d2)
+    else:
+        _check_err_mask(err, mask, "err_sd_m", rows=d1[:0])  # the shapes (the rows were checked by the caller)
+        _check_scores(scores, d1.size, d2.size, err.shape[2], method)
     n_steps = err.shape[2]
 
     if units is not None and np.shape(units) != (n_all,):
@@ -365,8 +374,11 @@ def calibrate_scenarios(
 
     out: dict[tuple[str, float], Interval] = {}
     # Per-instance scores once (O(n T) floats); a scenario's calibration takes its rows of them.
-    scores_d1 = _instance_scores(err, mask, d1, method)
-    scores_d2 = None if method is Method.COPULA else _instance_scores(err, mask, d2, method)
+    if scores is None:
+        scores_d1 = _instance_scores(err, mask, d1, method)
+        scores_d2 = None if method is Method.COPULA else _instance_scores(err, mask, d2, method)
+    else:
+        scores_d1, scores_d2 = scores
 
     def prepared(s1: NDArrayBool | None, s2: NDArrayBool | None, stream: int) -> _Prepared:
         rows1 = d1 if s1 is None else d1[s1]
@@ -391,3 +403,12 @@ def calibrate_scenarios(
                 iv = iv.with_fallback(pooled_by_alpha[a])
             out[(name, a)] = iv
     return out
+
+
+def _check_scores(scores: tuple[NDArrayFloat, NDArrayFloat | None], n1: int, n2: int, n_steps: int, method: Method) -> None:
+    """Raise CalibrationError unless precomputed ``scores`` fit the D1 / D2 rows (D2's only where the method reads them)."""
+    s1, s2 = scores
+    if np.shape(s1) != (n1, n_steps, 2):
+        raise CalibrationError(f"scores: D1's must be ({n1}, {n_steps}, 2), got {np.shape(s1)}")
+    if method is not Method.COPULA and np.shape(s2) != (n2, n_steps, 2):
+        raise CalibrationError(f"scores: D2's must be ({n2}, {n_steps}, 2) for {method.value}, got {np.shape(s2)}")

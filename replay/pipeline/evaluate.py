@@ -22,7 +22,6 @@ The (K, T, 2) arrays may also be array-likes that read those rows from the align
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,146 +35,15 @@ from replay.errors import CalibrationError
 from replay.model import POOLED_LABEL, SCENARIO_LABELS
 from replay.reliability import DEFAULT_FAMILIES, Family, Reliability, RiskConfig, discriminate_many, family_for
 from replay.calibration.splits import Split, split_groups
+from replay.pipeline.results import (  # noqa: F401 - re-exported: the evaluation's names
+    CalibrationConfig, Evaluation, Instances, IntervalMetrics, PointMetrics, RepeatSummary,
+)
 from replay.runtime.stage_clock import StageClock, stage_of
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 ALL_LABELS = (*SCENARIO_LABELS, POOLED_LABEL)
 BLOCK_ELEMENTS = 1 << 21
 """Array elements per block of instances gathered at once (about 16 MB once upcast to float64)."""
-
-
-@dataclass(frozen=True)
-class CalibrationConfig:
-    """How intervals are calibrated."""
-
-    alphas: tuple[float, ...] = (0.2, 0.1, 0.05)
-    method: Method = Method.COPULA
-    cal_fraction: float = 0.5
-    d1_fraction: float = 0.5
-    seed: int = 0
-    coverage: Coverage = Coverage.INSTANCE
-    guarantee: Guarantee = Guarantee.MARGINAL
-    delta: float = 0.1
-    fallback: bool = False  # True: insufficient classes get the pooled radii (labelled, without a guarantee)
-    repeats: int = 1  # splits with seeds seed .. seed + repeats - 1; the outputs keep seed
-    unit: str | None = None  # "agent" or "log"; None: agent for one log, log for several
-
-
-@dataclass(frozen=True)
-class Instances:
-    """Complete instances of one predictor, as arrays.
-
-    The float arrays are float32 as :func:`replay.pipeline.load_instances` reads them from the aligned
-    tables (float64 is accepted too); the functions here upcast the blocks they compute on.
-
-    Attributes:
-        err_sd_m: (N, K, T, 2) signed Frenet errors.
-        pred_sd_m: (N, K, T, 2) predicted modes in Frenet coordinates.
-        mode_mask: (N, K) True where the mode exists.
-        mode_prob: (N, K) mode probabilities.
-        pred_xy_m: (N, K, T, 2) predicted modes, map frame.
-        gt_xy_m: (N, T, 2) observed future, map frame.
-        scenario: (N,) int ScenarioClass codes.
-        group: (N,) str split unit of each instance (agent id, or log id across logs).
-        t0_ns: (N,) prediction times.
-    """
-
-    err_sd_m: NDArrayFloat
-    pred_sd_m: NDArrayFloat
-    mode_mask: NDArrayBool
-    mode_prob: NDArrayFloat
-    pred_xy_m: NDArrayFloat
-    gt_xy_m: NDArrayFloat
-    scenario: NDArrayInt
-    group: np.ndarray
-    t0_ns: NDArrayInt
-
-    @property
-    def n(self) -> int:
-        """Number of instances."""
-        return int(self.scenario.shape[0])
-
-    def take(self, idx: NDArrayInt) -> Instances:
-        """The instances at ``idx``."""
-        return Instances(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
-
-
-@dataclass(frozen=True)
-class IntervalMetrics:
-    """Held-out metrics of one (scenario, alpha).
-
-    ``coverage`` is the quantity the guarantee is about: under ``Coverage.INSTANCE`` the mean over test units of
-    the fraction of each unit's predictions covered, under ``Coverage.AGENT`` the fraction of test units all of
-    whose predictions are covered. ``instance_coverage`` weighs every prediction once; ``agent_coverage`` is the
-    fraction of fully covered units. ``coverage_ci_95`` is a percentile interval of ``coverage`` from resampling
-    the test units. All are None where no band is drawn (an insufficient class without ``fallback``) or there is
-    no test instance.
-    """
-
-    n_test: int
-    coverage: float | None
-    instance_coverage: float | None
-    agent_coverage: float | None
-    coverage_ci_95: tuple[float, float] | None
-    n_units_test: int
-    mean_box_area_m2: float
-    union_area_m2: float
-    status: str
-    fallback: bool
-
-    @property
-    def joint_coverage(self) -> float:
-        """Instance-weighted joint coverage (NaN where none is reported)."""
-        return float("nan") if self.instance_coverage is None else self.instance_coverage
-
-
-@dataclass(frozen=True)
-class RepeatSummary:
-    """What one split can do: over ``n`` splits (seeds seed .. seed + n - 1), the mean and the 5 and 95 %
-    quantiles of the realized coverage and of the mean box area (m^2), and the fraction of splits whose cell was
-    ``ok``. Only the splits where the cell was calibrated on its own data (``ok``) count toward the coverage and
-    area figures: a split where the class fell back to the pooled radii (``--fallback pooled``) is not the
-    class's realized coverage, and is counted in ``n_fallback`` instead."""
-
-    n: int
-    coverage_mean: float | None
-    coverage_p05: float | None
-    coverage_p95: float | None
-    area_mean_m2: float | None
-    area_p05_m2: float | None
-    area_p95_m2: float | None
-    fraction_ok: float
-    n_fallback: int = 0
-
-
-@dataclass(frozen=True)
-class PointMetrics:
-    """AV2 point-accuracy metrics of one scenario on held-out instances."""
-
-    n: int
-    min_ade_m: float
-    min_fde_m: float
-    miss_rate: float
-    brier_min_fde: float
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    """Everything computed for one predictor."""
-
-    predictor: str
-    step_s: float
-    calibration: CalibrationSet
-    applied: bool  # True when a saved calibration was applied (every instance is a test instance)
-    split: Split
-    test_scenario: NDArrayInt
-    intervals: Mapping[tuple[str, float], IntervalMetrics]
-    points: Mapping[str, PointMetrics]
-    mae_sd_m: Mapping[str, NDArrayFloat]  # (T, 2) per scenario, on calibration data
-    reliability: Mapping[tuple[str, float], Reliability]
-    reliability_raw: Mapping[tuple[str, float], Reliability] = field(default_factory=dict)
-    repeats: Mapping[tuple[str, float], RepeatSummary] = field(default_factory=dict)
-    coverage_target: Coverage = Coverage.INSTANCE
 
 
 def _mean(x: np.ndarray) -> float:
@@ -204,6 +72,15 @@ def _blocks(rows: NDArrayInt, size: int) -> Iterator[tuple[NDArrayInt, NDArrayIn
     for start in range(0, rows.size, size):
         pos = order[start : start + size]
         yield pos, rows[pos]
+
+
+def _take(block: NDArrayInt, *arrays: np.ndarray) -> list[np.ndarray]:
+    """The rows ``block`` of each array; columns of one aligned table (``load_instances(..., lazy=True)``) are read
+    together, each stored column once (``err_sd_m`` is ``pred_sd_m - gt_sd_m`` there)."""
+    together = getattr(arrays[0], "take_together", None)
+    if together is not None and all(getattr(a, "table", None) is arrays[0].table for a in arrays[1:]):
+        return together(block, *arrays[1:])
+    return [a[block] for a in arrays]
 
 
 def measure(
@@ -249,14 +126,15 @@ def measure(
     covered = np.zeros((rows.size, 2 * n_a), dtype=bool)  # columns: the pooled alphas, then the own class's
     areas = np.full((rows.size, 2 * n_a), np.inf)
     for sl, block in _blocks(rows, size):
-        err, mask = test.err_sd_m[block], test.mode_mask[block]
+        err, pred = _take(block, test.err_sd_m, test.pred_sd_m) if union else (test.err_sd_m[block], None)
+        mask = test.mode_mask[block]
         n = block.size
         q = np.concatenate([np.broadcast_to(radii[POOLED_LABEL], (n, *radii[POOLED_LABEL].shape)), own_radii[sc[sl]]],
                            axis=1)  # (n, 2 A, T, 2)
         covered[sl] = metrics.joint_covered_sets(err, mask, q)
         if union:
             fin = np.concatenate([np.broadcast_to(finite[POOLED_LABEL], (n, n_a)), own_finite[sc[sl]]], axis=1)
-            got = metrics.union_areas_m2(test.pred_sd_m[block], mask, q[..., 0], q[..., 1])
+            got = metrics.union_areas_m2(pred, mask, q[..., 0], q[..., 1])
             areas[sl] = np.where(fin, got, np.inf)
         if progress is not None:
             progress(n)
@@ -339,6 +217,7 @@ def reliability_by_scenario(
     risk_cfg: RiskConfig,
     families: Mapping[str, Family] = DEFAULT_FAMILIES,
     rows: NDArrayInt | None = None,
+    best: np.ndarray | None = None,
 ) -> tuple[dict[str, NDArrayFloat], dict[tuple[str, float], Reliability], dict[tuple[str, float], Reliability]]:
     """Per scenario, the best-mode MAE on calibration data, and the discriminator per alpha (fitted and raw).
 
@@ -351,6 +230,7 @@ def reliability_by_scenario(
         risk_cfg: the discriminator's risk parameters.
         families: reliability-model family per scenario.
         rows: the calibration instances, as indices into ``cal`` (None: all of them).
+        best: ``best_abs_err(cal, rows)`` if the calibration computed it already (None: computed here).
 
     Returns:
         The MAE (T, 2) per scenario, and the fitted and raw :class:`Reliability` per (scenario, alpha).
@@ -358,16 +238,24 @@ def reliability_by_scenario(
     rows = _rows(cal, rows)
     sc = cal.scenario[rows]
     t = cal.err_sd_m.shape[2]
-    # |err| of float32 errors is a float32 value: kept as float32 it is exact, in half the memory
-    best = np.empty((rows.size, t, 2), dtype=np.float32 if cal.err_sd_m.dtype == np.float32 else np.float64)
     size = max(1, BLOCK_ELEMENTS // max(1, _per_instance(cal)))
-    for sl, block in _blocks(rows, size):
-        best[sl] = best_mode_abs_err(cal.err_sd_m[block], cal.mode_mask[block])
+    best = best_abs_err(cal, rows) if best is None else best
     mae: dict[str, NDArrayFloat] = {}
     for label in ALL_LABELS:
         sel = _select(sc, label)
         mae[label] = _row_mean(best, np.flatnonzero(sel), size * _per_instance(cal) // (2 * t)) if sel.any() else np.full((t, 2), np.nan)
     return (mae, *discriminate_cells(mae, calibration, risk_cfg, families))
+
+
+def best_abs_err(inst: Instances, rows: NDArrayInt) -> np.ndarray:
+    """(len(rows), T, 2) |err| of the best mode of each instance ``rows`` (``best_mode_abs_err``), block by block,
+    checking the rows as it goes. |err| of float32 errors is a float32 value: kept as float32 it is exact, in half
+    the memory (upcast, it is the float64 path's value)."""
+    best = np.empty((rows.size, inst.err_sd_m.shape[2], 2),
+                    dtype=np.float32 if inst.err_sd_m.dtype == np.float32 else np.float64)
+    for sl, block in _blocks(rows, max(1, BLOCK_ELEMENTS // max(1, _per_instance(inst)))):
+        best[sl] = best_mode_abs_err(inst.err_sd_m[block], inst.mode_mask[block])
+    return best
 
 
 def _row_mean(a: np.ndarray, idx: NDArrayInt, block: int) -> NDArrayFloat:
@@ -435,10 +323,10 @@ def evaluate(
     if saved is not None:
         saved.check_compatible(t, step_s)
         split = Split(np.zeros(0, np.int64), np.zeros(0, np.int64), np.arange(inst.n))
-        calibration = saved
+        calibration, best = saved, None
     else:
         with stage_of(clock, "calibration", total=1, unit="predictor") as advance:
-            split, intervals = _split_and_calibrate(inst, cfg, cfg.seed)
+            split, intervals, best = _calibrate_split(inst, cfg, cfg.seed)
             advance(1)
         groups = lambda idx: tuple(sorted({str(g) for g in inst.group[idx]}))  # noqa: E731
         calibration = CalibrationSet(
@@ -471,7 +359,8 @@ def evaluate(
     cal_idx = split.cal_idx
     with stage_of(clock, "discrimination", total=1, unit="predictor") as advance:
         mae, fitted, raw = reliability_by_scenario(
-            inst, calibration, risk_cfg, families, rows=cal_idx if cal_idx.size else None
+            inst, calibration, risk_cfg, families, rows=cal_idx if cal_idx.size else None,
+            best=best if cal_idx.size else None,
         )
         advance(1)
     with stage_of(clock, "measurement", total=int(split.test_idx.size), unit="inst") as advance:
@@ -513,13 +402,28 @@ def _saved_coverage(saved: CalibrationSet) -> Coverage:
 
 def _split_and_calibrate(inst: Instances, cfg: CalibrationConfig, seed: int) -> tuple[Split, dict]:
     """The seeded split by unit, and the unit-level calibration of every class on it."""
+    return _calibrate_split(inst, cfg, seed)[:2]
+
+
+def _calibrate_split(inst: Instances, cfg: CalibrationConfig, seed: int) -> tuple[Split, dict, np.ndarray | None]:
+    """The seeded split by unit, the unit-level calibration of every class on it, and the best mode's |err| of the
+    calibration rows (``split.cal_idx``; None for ``paper``, whose scores are others).
+
+    One pass over the calibration rows checks them and gives the best-mode |err| that is both the copula's and
+    bonferroni's per-instance score and the discriminator's MAE input, so neither reads the rows again for it."""
     split = split_groups(inst.group, cfg.cal_fraction, cfg.d1_fraction, rng=np.random.default_rng(seed))
+    best = scores = None
+    if Method(cfg.method) is not Method.PAPER:
+        cal = split.cal_idx
+        best = best_abs_err(inst, cal)
+        d2 = None if Method(cfg.method) is Method.COPULA else best[np.searchsorted(cal, split.d2_idx)].astype(np.float64)
+        scores = (best[np.searchsorted(cal, split.d1_idx)].astype(np.float64), d2)
     intervals = calibrate_scenarios(
         inst.err_sd_m, inst.mode_mask, inst.scenario.astype(np.int64), list(SCENARIO_LABELS),
         split.d1_idx, split.d2_idx, cfg.alphas, cfg.method, units=inst.group, coverage=cfg.coverage,
-        guarantee=cfg.guarantee, delta=cfg.delta, fallback=cfg.fallback, seed=seed,
+        guarantee=cfg.guarantee, delta=cfg.delta, fallback=cfg.fallback, seed=seed, scores=scores,
     )
-    return split, intervals
+    return split, intervals, best
 
 
 def repeat_splits(

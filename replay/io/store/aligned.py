@@ -537,22 +537,24 @@ class CompleteRows:
 
     def gather(self, name: str, idx: np.ndarray) -> np.ndarray:
         """Column ``name`` at the complete instances ``idx`` (in that order)."""
+        return self.gather_columns([name], idx)[0]
+
+    def gather_columns(self, names: list[str], idx: np.ndarray) -> list[np.ndarray]:
+        """Columns ``names`` at the complete instances ``idx`` (in that order), each stored column read once
+        (``err_sd_m`` and ``pred_sd_m`` together read ``pred_sd_m`` once)."""
         rows = self.rows[idx]
-        shape, dtype = self._layout(name)
-        out = np.empty((rows.size, *shape), dtype=dtype)
         wanted, inverse = np.unique(rows, return_inverse=True)  # sorted, distinct: runs of rows are one read
         g = np.searchsorted(self._starts, wanted, side="right") - 1
         batches, first = np.unique(g, return_index=True)
         bounds = np.r_[first, wanted.size]
-        got = np.empty((wanted.size, *shape), dtype=dtype)
+        got = [np.empty((wanted.size, *shape), dtype=dtype) for shape, dtype in map(self._layout, names)]
+        stored = list(dict.fromkeys(s for name in names for s in _DERIVED.get(name, (name,))))
         for gb, lo, hi in zip(batches, bounds[:-1], bounds[1:]):
             local = wanted[lo:hi] - self._starts[gb]
-            if name in _DERIVED:
-                got[lo:hi] = self._rows_of("pred_sd_m", gb, local) - self._rows_of("gt_sd_m", gb, local)[:, None]
-            else:
-                got[lo:hi] = self._rows_of(name, gb, local)
-        out[:] = got[inverse.reshape(-1)]
-        return out
+            read = {s: self._rows_of(s, gb, local) for s in stored}
+            for name, out in zip(names, got):
+                out[lo:hi] = read["pred_sd_m"] - read["gt_sd_m"][:, None] if name in _DERIVED else read[name]
+        return [values[inverse.reshape(-1)] for values in got]
 
     def __del__(self) -> None:
         for fd in getattr(self, "_fds", {}).values():
@@ -574,6 +576,15 @@ class _LazyColumn:
 
     def __len__(self) -> int:
         return self.shape[0]
+
+    @property
+    def table(self) -> CompleteRows:  # the table the column is read from
+        return self._rows
+
+    def take_together(self, idx: np.ndarray, *others: _LazyColumn) -> list[np.ndarray]:
+        """This column and ``others`` (columns of the same table) at the rows ``idx``, each stored column read once."""
+        names = [self.name, *(o.name for o in others)]
+        return self._rows.gather_columns(names, np.asarray(idx).astype(np.int64, copy=False))
 
     def __getitem__(self, key: object) -> np.ndarray:
         if isinstance(key, slice):
