@@ -198,7 +198,7 @@ def _calibration_options(f):
 
 def _calibration_config(alphas, method, seed, cal_fraction, d1_fraction, risk_threshold, c_s, c_d,
                         unit=None, coverage="instance", guarantee="marginal", delta=0.1, fallback="none", repeats=1):
-    from replay.pipeline.evaluate import CalibrationConfig
+    from replay.pipeline.results import CalibrationConfig
     from replay.reliability import RiskConfig
 
     cal = CalibrationConfig(

@@ -15,6 +15,7 @@ from __future__ import annotations
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
@@ -23,16 +24,17 @@ from replay.config import ReadConfig, to_jsonable
 from replay.errors import InputError, OutputError
 from replay.calibration import CalibrationFile
 from replay.io.calibration_file import load_calibration, save_calibration
-from replay.pipeline.evaluate import CalibrationConfig
 from replay.io.mcap.source import ReadReport
 from replay.runtime.memory import release_free_memory
-from replay.export.frames import display_alpha
 from replay.runtime.parallel import default_workers
 from replay.pipeline import RunResult, run
 from replay.pipeline.stages import JobStages
 from replay.runtime.stage_clock import StageClock
 from replay.runtime.tempfiles import make_temp_dir, make_temp_file, remove_stale, temp_root
-from replay.reliability import RiskConfig
+
+if TYPE_CHECKING:  # the evaluation and the discriminator (and scipy) are imported when they run, after the pass
+    from replay.pipeline.evaluate import CalibrationConfig
+    from replay.reliability import RiskConfig
 
 
 @dataclass(frozen=True)
@@ -158,6 +160,7 @@ def main_job(opts: MainJobOptions) -> RunResult:
 
 
 def _main_job(opts: MainJobOptions, job: JobStages, clock: StageClock) -> RunResult:
+    from replay.export.frames import display_alpha
     from replay.export.summary import build_summary, write_summary
     from replay.export.tables import print_alignment, print_calibration_tables, print_critical_tables
 

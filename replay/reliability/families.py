@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from types import MappingProxyType
 
 import numpy as np
-from scipy.special import expit
+from replay.reliability.logistic import expit
 
 from replay.errors import ConfigError
 from replay.typing import NDArrayFloat

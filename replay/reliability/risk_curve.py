@@ -14,7 +14,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy.special import expit
+from replay.reliability.logistic import expit
 
 from replay.errors import CalibrationError, ConfigError
 from replay.typing import NDArrayFloat

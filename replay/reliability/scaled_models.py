@@ -21,7 +21,7 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-from scipy.special import expit
+from replay.reliability.logistic import expit
 
 from replay.typing import NDArrayFloat
 
