@@ -34,6 +34,7 @@ _HELPERS: dict[int, Callable] = {}  # id -> every function marked with @inline, 
 _COMPILED_HELPERS: dict[int, Callable] = {}  # id of the Python helper -> its numba dispatcher
 _MODULES: dict[str, dict] = {}  # module name -> namespace, for every module that defines kernels or helpers
 _KERNELS: list[Lazy] = []
+_INTRINSICS: dict[int, tuple[Callable, str]] = {}  # id -> (the Python stand-in, the dotted name of numba's intrinsic)
 
 
 def enabled() -> bool:
@@ -57,10 +58,16 @@ def set_enabled(on: bool) -> bool:
 
 def _compile_helpers(numba) -> None:  # noqa: ANN001 - the numba module, imported by the caller
     """Every helper becomes a numba function in each kernel module's namespace (where a name still holds the
-    Python function, its own or one imported from another kernel module)."""
+    Python function, its own or one imported from another kernel module), and every stand-in of a numba intrinsic
+    (:func:`intrinsic`) the intrinsic."""
+    import importlib  # noqa: PLC0415
+
     for namespace in _MODULES.values():
         for name, obj in list(namespace.items()):
-            if _HELPERS.get(id(obj)) is obj:
+            if id(obj) in _INTRINSICS and _INTRINSICS[id(obj)][0] is obj:
+                module, attr = _INTRINSICS[id(obj)][1].rsplit(".", 1)
+                namespace[name] = getattr(importlib.import_module(module), attr)
+            elif _HELPERS.get(id(obj)) is obj:
                 if id(obj) not in _COMPILED_HELPERS:
                     _COMPILED_HELPERS[id(obj)] = numba.njit(cache=True, inline="always", error_model="numpy")(obj)
                 namespace[name] = _COMPILED_HELPERS[id(obj)]
@@ -104,6 +111,19 @@ def inline(fn):  # noqa: ANN001, ANN201 - decorator: a helper of kernels (plain 
     _MODULES[fn.__module__] = fn.__globals__
     _HELPERS[id(fn)] = fn
     return fn
+
+
+def intrinsic(dotted: str) -> Callable[[Callable], Callable]:
+    """Decorator: a Python function that kernels call, replaced by numba's intrinsic ``dotted`` (a module path and
+    a name, e.g. ``numba.cpython.unsafe.numbers.trailing_zeros``) when the kernels compile; the Python function gives
+    its values on the numpy path and documents them."""
+
+    def mark(fn):  # noqa: ANN001, ANN202
+        _MODULES[fn.__module__] = fn.__globals__
+        _INTRINSICS[id(fn)] = (fn, dotted)
+        return fn
+
+    return mark
 
 
 def loaded() -> list[str]:

@@ -8,7 +8,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from replay.jit import enabled, inline as _jit_inline, kernel as _jit
+from replay.jit import enabled, inline as _jit_inline, intrinsic as _jit_intrinsic, kernel as _jit
 from replay.typing import NDArrayFloat
 
 
@@ -27,6 +27,13 @@ os.register_at_fork(after_in_child=_POOL.clear)  # a forked process has none of 
 
 UNION_MAX_MODES = 32
 """Largest K the union-area kernel takes: a row of 2K - 1 grid cells is one 64-bit mask."""
+
+
+@_jit_intrinsic("numba.cpython.unsafe.numbers.trailing_zeros")
+def _trailing_zeros(x):  # noqa: ANN001, ANN202
+    """The index of the lowest set bit of ``x`` > 0 (one instruction, compiled)."""
+    x = int(x)
+    return (x & -x).bit_length() - 1
 
 
 @_jit_inline
@@ -76,8 +83,9 @@ def _union_areas(pred, mask, qs, qd, out):  # noqa: ANN001
     Per instance and step the valid modes' centres are sorted once, in s and in d, for every set of radii: with
     boxes of one size the sorted edges are a merge of the sorted lower and upper edges. Box j covers the grid's
     strips (and rows) between its lower and its upper edge, a contiguous range, so its covered rows are one bit
-    mask made from those two positions; a strip's covered rows are the OR of its boxes' masks. The area is
-    ``sum_i width_s[i] * sum_c width_d[c]`` over the covered cells in ascending order, the numpy path's sums:
+    mask made from those two positions, ORed into the strips between its two s positions. The area is
+    ``sum_i width_s[i] * sum_c width_d[c]`` over the covered cells in ascending order (a strip's set bits, lowest
+    first), the numpy path's sums:
     the terms it adds for uncovered or zero-width cells (absent modes' edges are copies of a valid one's) are
     +0.0, which changes no sum, and a cell of positive width is covered by a box exactly when it lies in its range.
 
@@ -101,7 +109,7 @@ def _union_areas(pred, mask, qs, qd, out):  # noqa: ANN001
     hs_ = np.empty(k, np.int64)
     ld = np.empty(k, np.int64)
     hd_ = np.empty(k, np.int64)
-    rows_of = np.empty(k, np.uint64)
+    strip_rows = np.empty(2 * k, np.uint64)  # per strip, its covered rows as one bit mask
     valid = np.empty(k, np.int64)
     one = np.uint64(1)
     for b in range(n):
@@ -120,16 +128,20 @@ def _union_areas(pred, mask, qs, qd, out):  # noqa: ANN001
             for a in range(n_sets):
                 _merge_edges(cs, os_, nv, qs[b, a, t], es, ls, hs_)
                 _merge_edges(cd, od, nv, qd[b, a, t], ed, ld, hd_)
-                for v in range(nv):  # the rows between box v's edges, as one mask
-                    rows_of[v] = ((one << np.uint64(hd_[v])) - one) ^ ((one << np.uint64(ld[v])) - one)
+                for i in range(m - 1):
+                    strip_rows[i] = np.uint64(0)
+                for v in range(nv):  # the rows between box v's edges, as one mask, in each strip between them
+                    mask_v = ((one << np.uint64(hd_[v])) - one) ^ ((one << np.uint64(ld[v])) - one)
+                    for i in range(ls[v], hs_[v]):
+                        strip_rows[i] |= mask_v
                 area = 0.0
-                for i in range(m - 1):  # branch-free: these comparisons are data-dependent coin flips
-                    rows = np.uint64(0)
-                    for v in range(nv):
-                        rows |= rows_of[v] * np.uint64((ls[v] <= i) & (i < hs_[v]))
+                for i in range(m - 1):
+                    rows = strip_rows[i]
                     length = 0.0
-                    for c in range(m - 1):  # ascending cells, as the numpy path adds them (0.0 where uncovered)
-                        length += (ed[c + 1] - ed[c]) * np.float64((rows >> np.uint64(c)) & one)
+                    while rows:  # the covered cells in ascending order, as the numpy path adds them
+                        c = _trailing_zeros(rows)
+                        length += ed[c + 1] - ed[c]
+                        rows &= rows - one
                     area += (es[i + 1] - es[i]) * length
                 out[b, a, t] = area
 
