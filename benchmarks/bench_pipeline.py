@@ -146,6 +146,7 @@ elif mode == "main":
     # module functions that evaluate() calls by name.
     timed(PR, "run_alignment", "read pass")
     timed(E, "_split_and_calibrate", "calibration")
+    timed(E, "_calibrate_split", "calibration")  # what evaluate() calls (with the best-mode pass) in newer trees
     timed(E, "measure", "measurement")
     timed(E, "point_metrics", "measurement")
     timed(E, "reliability_by_scenario", "discrimination")
