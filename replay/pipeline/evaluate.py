@@ -401,19 +401,23 @@ def _saved_coverage(saved: CalibrationSet) -> Coverage:
 
 
 def _split_and_calibrate(inst: Instances, cfg: CalibrationConfig, seed: int) -> tuple[Split, dict]:
-    """The seeded split by unit, and the unit-level calibration of every class on it."""
-    return _calibrate_split(inst, cfg, seed)[:2]
+    """The seeded split by unit, and the unit-level calibration of every class on it (the repeated splits: no
+    discriminator reads the calibration rows' best modes, so the calibration scores only what it needs)."""
+    return _calibrate_split(inst, cfg, seed, share=False)[:2]
 
 
-def _calibrate_split(inst: Instances, cfg: CalibrationConfig, seed: int) -> tuple[Split, dict, np.ndarray | None]:
+def _calibrate_split(
+    inst: Instances, cfg: CalibrationConfig, seed: int, share: bool = True
+) -> tuple[Split, dict, np.ndarray | None]:
     """The seeded split by unit, the unit-level calibration of every class on it, and the best mode's |err| of the
-    calibration rows (``split.cal_idx``; None for ``paper``, whose scores are others).
+    calibration rows (``split.cal_idx``; None for ``paper``, whose scores are others, or without ``share``).
 
-    One pass over the calibration rows checks them and gives the best-mode |err| that is both the copula's and
-    bonferroni's per-instance score and the discriminator's MAE input, so neither reads the rows again for it."""
+    With ``share``, one pass over the calibration rows checks them and gives the best-mode |err| that is both the
+    copula's and bonferroni's per-instance score and the discriminator's MAE input, so neither reads the rows again
+    for it."""
     split = split_groups(inst.group, cfg.cal_fraction, cfg.d1_fraction, rng=np.random.default_rng(seed))
     best = scores = None
-    if Method(cfg.method) is not Method.PAPER:
+    if share and Method(cfg.method) is not Method.PAPER:
         cal = split.cal_idx
         best = best_abs_err(inst, cal)
         d2 = None if Method(cfg.method) is Method.COPULA else best[np.searchsorted(cal, split.d2_idx)].astype(np.float64)
