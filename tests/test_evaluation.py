@@ -21,6 +21,9 @@ from replay.pipeline.evaluate import CalibrationConfig, Instances, evaluate, mea
 from replay.io.store.aligned import iter_rows, read_columns, read_complete
 from replay.pipeline import INSTANCE_COLUMNS, concat_instances, load_instances, run_alignment
 from replay.reliability import RiskConfig
+from replay.calibration import Method, calibrate_scenarios
+from replay.errors import CalibrationError
+from replay.model import SCENARIO_LABELS
 
 FLOATS = ("err_sd_m", "pred_sd_m", "mode_prob", "pred_xy_m", "gt_xy_m")
 
@@ -451,3 +454,47 @@ def test_repeats_summarise_what_one_split_can_do_and_keep_the_first_seed(inst: I
     r = rep.repeats[("all", 0.3)]
     assert r.fraction_ok == 1.0 and r.coverage_mean == pytest.approx(float(np.mean(covs)), abs=1e-12)
     assert r.coverage_p05 == pytest.approx(float(np.quantile(covs, 0.05)), abs=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Work shared between the stages: one read of the calibration rows' best modes, columns read together
+# ----------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", [Method.COPULA, Method.BONFERRONI])
+def test_calibration_on_the_shared_best_modes_equals_its_own_scoring(inst: Instances, method: Method) -> None:
+    """The evaluation's one pass over the calibration rows (their best mode's |err|, which the discriminator reads
+    too) gives calibrate_scenarios the scores it would compute: the same radii bit for bit; scores that do not fit
+    the rows are refused."""
+    cfg = CalibrationConfig(alphas=(0.3, 0.1), method=method)
+    split, shared, best = evaluation._calibrate_split(inst, cfg, 4)
+    own_split, own = evaluation._split_and_calibrate(inst, cfg, 4)
+    np.testing.assert_array_equal(split.cal_idx, own_split.cal_idx)
+    assert best.shape == (split.cal_idx.size, 5, 2) and best.dtype == np.float32
+    np.testing.assert_array_equal(best, evaluation.best_abs_err(as_float64(inst), split.cal_idx))
+    assert list(shared) == list(own) and len(shared) == 10
+    assert_same(shared, own)
+    args = (inst.err_sd_m, inst.mode_mask, inst.scenario, list(SCENARIO_LABELS), split.d1_idx, split.d2_idx, [0.1], method)
+    with pytest.raises(CalibrationError, match=r"scores: D1's must be \(\d+, 5, 2\)"):
+        calibrate_scenarios(*args, units=inst.group, scores=(np.zeros((3, 5, 2)), None))
+    if method is Method.BONFERRONI:
+        with pytest.raises(CalibrationError, match="scores: D2's must be .* for bonferroni"):
+            calibrate_scenarios(*args, units=inst.group, scores=(np.zeros((split.d1_idx.size, 5, 2)), None))
+
+
+def test_columns_read_together_equal_the_columns_read_apart(demo_store) -> None:
+    """err_sd_m and pred_sd_m read together (pred_sd_m read once) give the values of each read alone, in the order
+    of any rows; the evaluation's take reads plain arrays by indexing."""
+    from replay.io.store.aligned import CompleteRows
+
+    rows = CompleteRows(demo_store)
+    err, pred, gt_xy = rows.column("err_sd_m"), rows.column("pred_sd_m"), rows.column("gt_xy_m")
+    idx = np.random.default_rng(1).permutation(rows.n)[:900]
+    got = err.take_together(idx, pred, gt_xy)
+    for col, values in zip((err, pred, gt_xy), got):
+        assert values.dtype == np.float32 and values.shape == (900, *col.shape[1:])
+        np.testing.assert_array_equal(values.view(np.uint32), col[idx].view(np.uint32), err_msg=col.name)
+    a, b = evaluation._take(idx, err, pred)
+    np.testing.assert_array_equal(a.view(np.uint32), err[idx].view(np.uint32))
+    plain = np.arange(12.0).reshape(6, 2)
+    np.testing.assert_array_equal(evaluation._take(np.array([4, 1]), plain, err)[0], plain[[4, 1]])

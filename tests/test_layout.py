@@ -165,3 +165,20 @@ def test_package_faces_define_nothing(layout) -> None:
                 continue
             offenders.setdefault(name, []).append(type(node).__name__ + f"@{node.lineno}")
     assert offenders == {}
+
+
+def test_the_main_job_starts_without_the_evaluation_or_scipy() -> None:
+    """The CLI and the main job's module import neither the evaluation nor scipy (0.3 s and more): they load when
+    the calibration runs, after the streaming pass. The discriminator's package itself imports without scipy."""
+    import subprocess
+    import sys
+
+    code = ("import sys, replay.cli, replay.pipeline.main_job, replay.reliability; "
+            "print(sorted({m.split('.')[0] for m in sys.modules if m.startswith('scipy')} "
+            "| {m for m in sys.modules if m == 'replay.pipeline.evaluate'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[]"
+    from replay.reliability.logistic import expit  # and the function is scipy's, once called
+
+    assert expit(0.0) == 0.5 and expit(-800.0) == 0.0
