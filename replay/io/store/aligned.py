@@ -577,14 +577,15 @@ class _LazyColumn:
     def __len__(self) -> int:
         return self.shape[0]
 
-    @property
-    def table(self) -> CompleteRows:  # the table the column is read from
-        return self._rows
+    table = property(lambda self: self._rows, doc="The table the column is read from.")
 
     def take_together(self, idx: np.ndarray, *others: _LazyColumn) -> list[np.ndarray]:
-        """This column and ``others`` (columns of the same table) at the rows ``idx``, each stored column read once."""
-        names = [self.name, *(o.name for o in others)]
-        return self._rows.gather_columns(names, np.asarray(idx).astype(np.int64, copy=False))
+        """This column and ``others`` (columns of the same table) at the rows ``idx``, each stored column read once
+        (a table without ``gather_columns``, such as the fleet's dataset rows, reads them one by one)."""
+        idx, cols = np.asarray(idx).astype(np.int64, copy=False), (self, *others)
+        if not hasattr(self._rows, "gather_columns"):
+            return [self._rows.gather(c.name, idx) for c in cols]
+        return self._rows.gather_columns([c.name for c in cols], idx)
 
     def __getitem__(self, key: object) -> np.ndarray:
         if isinstance(key, slice):
