@@ -46,6 +46,7 @@ from replay.calibration import Coverage, Guarantee, Method  # noqa: E402
 from replay.errors import ConfigError, StoppedBySignal, UqReplayError  # noqa: E402
 from replay.cli_types import _BandModes, _json_object  # noqa: E402
 from replay.runtime.interrupt import handled_signals, signal_name, signal_of  # noqa: E402
+from replay.cli_online import ONLINE_KEYS, _online_config, _online_options  # noqa: E402
 
 COMMANDS_TAKING_A_LOG_FIRST = "run"
 # replay.sim.shift.ShiftKind's values, spelled out so that the CLI does not load the simulator to build its options
@@ -218,6 +219,7 @@ def _calibration_config(alphas, method, seed, cal_fraction, d1_fraction, risk_th
 @click.option("--out-dir", type=click.Path(file_okay=False, path_type=Path), help="Output folder.  [default: beside LOG]")
 @_read_options
 @_calibration_options
+@_online_options
 @click.option("--calibration", "calibration_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="Apply a saved calibration: no split, every instance is a test instance.")
 @click.option("--save-calibration", type=click.Path(dir_okay=False, path_type=Path), help="Write this run's calibration.")
@@ -241,13 +243,14 @@ def run_cmd(log: Path, out_dir, calibration_file, save_calibration, write_mcap, 
     from replay.pipeline.main_job import MainJobOptions, main_job
 
     read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
+    online = _online_config(**{k: opts.pop(k) for k in ONLINE_KEYS})
     cal_cfg, risk_cfg = _calibration_config(**opts)
     main_job(MainJobOptions(
         log=log, out_dir=out_dir or log.parent, read=read_cfg, calibration=cal_cfg, risk=risk_cfg,
         calibration_file=calibration_file, save_calibration=save_calibration, write_mcap=write_mcap,
         write_rrd=write_rrd, display_alpha=display_alpha, frame_stride=frame_stride, agents=tuple(agents) or None,
         scene_tolerance_m=scene_tolerance_m, band_modes=band_modes,
-        profile=profile,
+        profile=profile, online=online,
     ))
 
 
@@ -485,6 +488,7 @@ def predict_cmd(log: Path, out: Path, model: str, modes: int, horizon_s: float, 
 @click.option("--force", is_flag=True, help="Recompute the dataset's partitions of every log (dask engine).")
 @_read_options
 @_calibration_options
+@_online_options
 def audit_cmd(logs, baseline, candidate, baseline_logs, candidate_logs, out_dir, resamples, boot_seed, confidence,
               cal_resamples, multiplicity, fail_on, write_html, write_rrd, engine, dataset, scheduler, security,
               memory_limit, storage_options, force, **opts) -> None:
@@ -496,6 +500,7 @@ def audit_cmd(logs, baseline, candidate, baseline_logs, candidate_logs, out_dir,
     from replay.audit import AuditOptions, in_process, run_audit
 
     read_cfg = _read_config(**{k: opts.pop(k) for k in READ_KEYS})
+    online = _online_config(**{k: opts.pop(k) for k in ONLINE_KEYS})
     cal_cfg, risk_cfg = _calibration_config(**opts)
     inputs = in_process
     dask = engine == "dask" or (engine == "auto" and (scheduler is not None or max(len(logs), len(baseline_logs)) > 1))
@@ -516,7 +521,7 @@ def audit_cmd(logs, baseline, candidate, baseline_logs, candidate_logs, out_dir,
         logs=tuple(logs), baseline=baseline, candidate=candidate, baseline_logs=tuple(baseline_logs),
         candidate_logs=tuple(candidate_logs), out_dir=out_dir, read=read_cfg, calibration=cal_cfg, risk=risk_cfg,
         resamples=resamples, cal_resamples=cal_resamples, boot_seed=boot_seed, confidence=confidence,
-        multiplicity=multiplicity, fail_on=fail_on, write_html=write_html, write_rrd=write_rrd,
+        multiplicity=multiplicity, fail_on=fail_on, write_html=write_html, write_rrd=write_rrd, online=online,
     ), inputs)
     if code:
         raise click.exceptions.Exit(code)

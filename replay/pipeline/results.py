@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -149,3 +149,4 @@ class Evaluation:
     reliability_raw: Mapping[tuple[str, float], Reliability] = field(default_factory=dict)
     repeats: Mapping[tuple[str, float], RepeatSummary] = field(default_factory=dict)
     coverage_target: Coverage = Coverage.INSTANCE
+    online: Any = None  # --calibrator online: the predictor's replay.pipeline.online.OnlineEvaluation
