@@ -8,12 +8,12 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from replay.jit import enabled, inline as _jit_inline, kernel as _jit
+from replay.jit import enabled, inline as _jit_inline, intrinsic as _jit_intrinsic, kernel as _jit
 from replay.typing import NDArrayFloat
 
 
 _THREADS = max(1, min(2, os.cpu_count() or 1))  # the kernel releases the GIL: rows are split over the cores
-_MIN_ROWS_PER_THREAD = 256
+_MIN_ROWS_PER_THREAD = 16  # an instance is K x T x A areas (about 0.1 ms at K = 6, T = 80, A = 6): 16 rows outweigh a thread hand-off
 _POOL: list[ThreadPoolExecutor] = []
 
 
@@ -27,6 +27,13 @@ os.register_at_fork(after_in_child=_POOL.clear)  # a forked process has none of 
 
 UNION_MAX_MODES = 32
 """Largest K the union-area kernel takes: a row of 2K - 1 grid cells is one 64-bit mask."""
+
+
+@_jit_intrinsic("numba.cpython.unsafe.numbers.trailing_zeros")
+def _trailing_zeros(x):  # noqa: ANN001, ANN202
+    """The index of the lowest set bit of ``x`` > 0 (one instruction, compiled)."""
+    x = int(x)
+    return (x & -x).bit_length() - 1
 
 
 @_jit_inline
@@ -48,17 +55,20 @@ def _argsort_small(values, n, order):  # noqa: ANN001, ANN202
 def _merge_edges(centre, order, n, half, edges, pos_lo, pos_hi):  # noqa: ANN001, ANN202
     """The 2n edges ``centre -/+ half`` of n boxes of one width, sorted: the lower edges and the upper edges are each
     in the order of the centres, so their places in the sorted edges are a merge's (a lower edge before an upper
-    one it equals), counted without branches (the values a sort of all 2n gives). Records where each box's lower
-    and upper edge went."""
+    one it equals). Box r's lower edge has r lower edges before it and the upper edges below it (``c + half <
+    lo_r``); its upper edge has r upper edges before it and the lower edges at or below it (``c - half <= hi_r``).
+    Both counts only grow with r (the edges are sorted), so each is one pointer advanced over the n boxes: the
+    counts, and so the positions and the sorted edges, a sort of all 2n gives. Records where each box's lower and
+    upper edge went."""
+    before_lo = 0
+    before_hi = 0
     for r in range(n):
         lo_r = centre[order[r]] - half
         hi_r = centre[order[r]] + half
-        before_lo = 0
-        before_hi = 0
-        for j in range(n):
-            c = centre[order[j]]
-            before_lo += (c + half) < lo_r
-            before_hi += (c - half) <= hi_r
+        while before_lo < n and (centre[order[before_lo]] + half) < lo_r:
+            before_lo += 1
+        while before_hi < n and (centre[order[before_hi]] - half) <= hi_r:
+            before_hi += 1
         pos_lo[order[r]] = r + before_lo
         pos_hi[order[r]] = r + before_hi
         edges[r + before_lo] = lo_r
@@ -73,8 +83,9 @@ def _union_areas(pred, mask, qs, qd, out):  # noqa: ANN001
     Per instance and step the valid modes' centres are sorted once, in s and in d, for every set of radii: with
     boxes of one size the sorted edges are a merge of the sorted lower and upper edges. Box j covers the grid's
     strips (and rows) between its lower and its upper edge, a contiguous range, so its covered rows are one bit
-    mask made from those two positions; a strip's covered rows are the OR of its boxes' masks. The area is
-    ``sum_i width_s[i] * sum_c width_d[c]`` over the covered cells in ascending order, the numpy path's sums:
+    mask made from those two positions, ORed into the strips between its two s positions. The area is
+    ``sum_i width_s[i] * sum_c width_d[c]`` over the covered cells in ascending order (a strip's set bits, lowest
+    first), the numpy path's sums:
     the terms it adds for uncovered or zero-width cells (absent modes' edges are copies of a valid one's) are
     +0.0, which changes no sum, and a cell of positive width is covered by a box exactly when it lies in its range.
 
@@ -98,7 +109,7 @@ def _union_areas(pred, mask, qs, qd, out):  # noqa: ANN001
     hs_ = np.empty(k, np.int64)
     ld = np.empty(k, np.int64)
     hd_ = np.empty(k, np.int64)
-    rows_of = np.empty(k, np.uint64)
+    strip_rows = np.empty(2 * k, np.uint64)  # per strip, its covered rows as one bit mask
     valid = np.empty(k, np.int64)
     one = np.uint64(1)
     for b in range(n):
@@ -117,16 +128,20 @@ def _union_areas(pred, mask, qs, qd, out):  # noqa: ANN001
             for a in range(n_sets):
                 _merge_edges(cs, os_, nv, qs[b, a, t], es, ls, hs_)
                 _merge_edges(cd, od, nv, qd[b, a, t], ed, ld, hd_)
-                for v in range(nv):  # the rows between box v's edges, as one mask
-                    rows_of[v] = ((one << np.uint64(hd_[v])) - one) ^ ((one << np.uint64(ld[v])) - one)
+                for i in range(m - 1):
+                    strip_rows[i] = np.uint64(0)
+                for v in range(nv):  # the rows between box v's edges, as one mask, in each strip between them
+                    mask_v = ((one << np.uint64(hd_[v])) - one) ^ ((one << np.uint64(ld[v])) - one)
+                    for i in range(ls[v], hs_[v]):
+                        strip_rows[i] |= mask_v
                 area = 0.0
-                for i in range(m - 1):  # branch-free: these comparisons are data-dependent coin flips
-                    rows = np.uint64(0)
-                    for v in range(nv):
-                        rows |= rows_of[v] * np.uint64((ls[v] <= i) & (i < hs_[v]))
+                for i in range(m - 1):
+                    rows = strip_rows[i]
                     length = 0.0
-                    for c in range(m - 1):  # ascending cells, as the numpy path adds them (0.0 where uncovered)
-                        length += (ed[c + 1] - ed[c]) * np.float64((rows >> np.uint64(c)) & one)
+                    while rows:  # the covered cells in ascending order, as the numpy path adds them
+                        c = _trailing_zeros(rows)
+                        length += ed[c + 1] - ed[c]
+                        rows &= rows - one
                     area += (es[i + 1] - es[i]) * length
                 out[b, a, t] = area
 
