@@ -163,7 +163,7 @@ def test_kernels_equal_the_reference_rules(method: OnlineMethod, basis: str) -> 
 
 def test_agaci_is_a_convex_combination_of_aci_experts_that_each_keep_their_bound() -> None:
     """AgACI has no long-run guarantee (Zaffran et al. 2022 state none); what holds: its level lies between its
-    experts' (clipped) levels, and every expert, an ACI, keeps ACI's bound."""
+    experts' levels (unclipped, the values aggregated), and every expert, an ACI, keeps ACI's bound."""
     n = 4000
     kind, index = _no_delay(n)
     gammas = OnlineConfig().agaci_gammas
@@ -175,6 +175,34 @@ def test_agaci_is_a_convex_combination_of_aci_experts_that_each_keep_their_bound
             assert (level[a] >= lv.min(axis=1) - 1e-12).all() and (level[a] <= lv.max(axis=1) + 1e-12).all()
             for k, g in enumerate(gammas):
                 assert abs((1.0 - ecov[:, k].mean()) - alpha) <= (max(alpha, 1 - alpha) + g) / (g * n), (name, g)
+
+
+def test_agaci_aggregates_unclipped_expert_levels_by_hand() -> None:
+    """Two experts (gamma 0.1 and 0.5), alpha 0.2, no delay, every score 0.999 (covered only at a level >= 0.999).
+
+    1. Both experts at level 0.8, equal weights: the aggregate 0.8 misses. Every regret is 0 (both experts sit at the
+       aggregate), so the learning rates stay at their "not yet observed" value and the weights stay equal. The
+       experts move to alpha_t = 0.2 - gamma 0.8: 0.12 (level 0.88) and -0.2 (level 1.2, the whole plane).
+    2. The aggregate is the mean of the *unclipped* levels, (0.88 + 1.2) / 2 = 1.04 >= 1: the whole plane, covered.
+       (Clipping the second expert to 1 would give 0.94 < 0.999, a miss.) Regrets 0.2 (1.04 - x_k): +0.032 and
+       -0.032, so B = 0.032, V = 0.032^2, eta = min(1 / (2 B), sqrt(log 2 / V)) = 15.625, and the regularised regrets
+       r - eta r^2 = +0.016 and -0.048. Expert 1 (0.88) missed: alpha_t 0.04, level 0.96; expert 2 covered: -0.1,
+       level 1.1.
+    3. Weights exp(15.625 x (0.016, -0.048)) = exp(0.25), exp(-0.75), normalised e / (1 + e) and 1 / (1 + e): the
+       aggregate 0.96 + 0.14 / (1 + e) = 0.99765 < 0.999, a miss.
+    """
+    kind, index = _no_delay(3)
+    data = _knot(np.full(3, 0.999))
+    gammas = (0.1, 0.5)
+    expected = np.array([[0.8, 1.04, 0.96 + 0.14 / (1.0 + math.e)]])
+    experts: list = []
+    level, cov = rules.agaci(kind, index, *data, np.array([0.2]), gammas, experts=experts)
+    np.testing.assert_allclose(level, expected, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(cov, [[False, True, False]])
+    np.testing.assert_allclose(experts[0][0], [[0.8, 0.8], [0.88, 1.2], [0.96, 1.1]], rtol=0, atol=1e-12)
+    level_k, cov_k = run_rule(OnlineConfig(method=OnlineMethod.AGACI, agaci_gammas=gammas), kind, index, *data, (0.2,))
+    np.testing.assert_allclose(level_k, expected, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(cov_k, cov)
 
 
 @pytest.mark.parametrize("method", list(OnlineMethod))

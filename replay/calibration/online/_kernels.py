@@ -143,9 +143,8 @@ def _agaci(kind, index, jstar, n2, score, alphas, gammas, level, cov):  # noqa: 
             i = index[e]
             if kind[e] == 1:
                 for k in range(m):
-                    raw = 1.0 - alpha_k[k]
-                    expert_level[i, k] = min(max(raw, 0.0), 1.0)
-                    expert_cov[i, k] = _covered(raw, jstar[i], n2[i], score[i])
+                    expert_level[i, k] = 1.0 - alpha_k[k]  # unclipped: the value the aggregation sees
+                    expert_cov[i, k] = _covered(expert_level[i, k], jstar[i], n2[i], score[i])
                 mx = -math.inf
                 for k in range(m):
                     mx = max(mx, eta[k] * r_reg[k])

@@ -8,9 +8,13 @@ at an arrival it learns ``err`` (1 when that instance was not covered at the lev
 
 * **ACI** (Gibbs & Candes 2021): ``alpha_{t+1} = alpha_t + gamma (alpha - err_t)`` and ``l_t = 1 - alpha_t``:
   the region is the calibration's at ``alpha_t`` (empty for ``alpha_t >= 1``, everything for ``<= 0``).
-* **AgACI** (Zaffran et al. 2022): one ACI expert per ``gamma_k``; the level is the Bernstein Online Aggregation
-  (Wintenberger 2017, with the gradient trick, as ``opera::BOA`` computes it) of the experts' levels clipped to
-  [0, 1], under the pinball loss at ``tau = 1 - alpha`` of the instance's score against the aggregate.
+* **AgACI** (Zaffran et al. 2022): one plain ACI expert per ``gamma_k``, its ``alpha_t`` not clipped; the level
+  is the Bernstein Online Aggregation (Wintenberger 2017, with the gradient trick, as ``opera::BOA`` computes it)
+  of the experts' levels ``1 - alpha_t``, under the pinball loss at ``tau = 1 - alpha`` of the instance's score
+  against the aggregate. An expert at ``alpha_t <= 0`` predicts the whole plane; inside the aggregation it counts
+  at its own finite level ``1 - alpha_t >= 1`` (the paper's code replaces an infinite bound by a large finite
+  one), one at ``alpha_t >= 1`` (the empty region) at ``1 - alpha_t <= 0``. The aggregate is a level like any
+  other: at 1 or above its region is the whole plane.
 * **PID** (Angelopoulos, Candes & Tibshirani 2023): the quantile tracker on the [0, 1] score, ``q_{t+1} =
   q_t + eta (err_t - alpha)`` from ``q_1 = 1 - alpha``, plus the saturating integrator
   ``r_t(S_t) = K_I tan(S_t log(t + 1) / (C_sat (t + 1)))`` of the running miscoverage ``S_t = sum (err_i -
@@ -116,21 +120,20 @@ class _BOA:
 
 def agaci(kind: np.ndarray, index: NDArrayInt, jstar: NDArrayInt, n2: NDArrayInt, score: NDArrayFloat,
           alphas: NDArrayFloat, gammas: tuple[float, ...], experts: list | None = None) -> tuple[NDArrayFloat, NDArrayBool]:
-    """AgACI over the expert rates ``gammas``; ``experts``, if given, receives per alpha the experts' (clipped)
-    levels and coverage at every creation, (n, m) each."""
+    """AgACI over the expert rates ``gammas``; ``experts``, if given, receives per alpha the experts' levels
+    (``1 - alpha_t``, unclipped: the values aggregated) and coverage at every creation, (n, m) each."""
     n, m = jstar.size, len(gammas)
     g = np.asarray(gammas, dtype=np.float64)
     level, cov = np.zeros((len(alphas), n)), np.zeros((len(alphas), n), bool)
     for a, alpha in enumerate(alphas):
         alpha_k = np.full(m, float(alpha))
         boa = _BOA(m)
-        expert_level = np.zeros((n, m))  # each expert's clipped level at each instance's creation
+        expert_level = np.zeros((n, m))  # each expert's level 1 - alpha_t at each instance's creation
         expert_cov = np.zeros((n, m), bool)
         for k, i in zip(kind.tolist(), index.tolist()):
             if k == CREATION:
-                raw = 1.0 - alpha_k
-                expert_level[i] = np.clip(raw, 0.0, 1.0)
-                expert_cov[i] = [covered_at(v, jstar[i], n2[i], score[i]) for v in raw.tolist()]
+                expert_level[i] = 1.0 - alpha_k
+                expert_cov[i] = [covered_at(v, jstar[i], n2[i], score[i]) for v in expert_level[i].tolist()]
                 level[a, i] = boa.aggregate(expert_level[i])
                 cov[a, i] = covered_at(level[a, i], jstar[i], n2[i], score[i])
             else:
