@@ -30,6 +30,8 @@ method.
     .venv/bin/python benchmarks/online.py                                 # the full run (docs/online.md)
     .venv/bin/python benchmarks/online.py --seeds 2 --duration-s 200       # a look
     .venv/bin/python benchmarks/online.py --json out/online.json          # also every record
+    .venv/bin/python benchmarks/online.py --methods offline,agaci          # one rule (with offline, for its checks)
+    .venv/bin/python benchmarks/online.py --seed-list 98,99 --no-real      # the development drives (docs/online.md)
 
 One process (the machine is shared); each drive is simulated, written, aligned and dropped.
 """
@@ -342,6 +344,7 @@ def run_real(shared: Path, work: Path, methods: tuple[str, ...]) -> list[dict[st
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=20, help="drives per shift kind (seeds 1..N)")
+    ap.add_argument("--seed-list", help="these seeds instead of 1..N, comma-separated (the development drives: 98,99)")
     ap.add_argument("--duration-s", type=float, default=300.0)
     ap.add_argument("--shift-at-s", type=float, default=150.0)
     ap.add_argument("--kinds", default=",".join(KINDS))
@@ -364,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     print(f"# online calibrator benchmark, {datetime.date.today().isoformat()}, commit {_commit()}")
     print(f"command: {' '.join(['python', 'benchmarks/online.py', *(argv if argv is not None else sys.argv[1:])])}")
-    print(f"{args.seeds} seeds x kinds {kinds}, SimConfig(duration_s={args.duration_s:g}), shift at {args.shift_at_s:g} s "
+    print(f"{'seeds ' + args.seed_list if args.seed_list else f'{args.seeds} seeds'} x kinds {kinds}, SimConfig(duration_s={args.duration_s:g}), shift at {args.shift_at_s:g} s "
           f"(default factors), alphas {ALPHAS}; online {'warm-up' if args.warm_up else 'warm-started from the calibration drive'}; "
           f"defaults {OnlineConfig()}")
     out: dict[str, Any] = {}
@@ -374,7 +377,8 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint = args.json.with_suffix(".partial.json") if args.json else None
             if checkpoint is not None:
                 checkpoint.parent.mkdir(parents=True, exist_ok=True)
-            records = run_simulated(list(range(1, args.seeds + 1)), kinds, methods, args.duration_s, args.shift_at_s,
+            seeds = [int(x) for x in args.seed_list.split(",")] if args.seed_list else list(range(1, args.seeds + 1))
+            records = run_simulated(seeds, kinds, methods, args.duration_s, args.shift_at_s,
                                     work, args.workers, not args.warm_up, checkpoint)
             rows = summarise(records)
             print_tables(rows)
