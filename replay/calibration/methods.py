@@ -18,7 +18,7 @@ from replay.calibration.intervals import (
     POOLED_SCENARIO, CalibrationStatus, Coverage, Guarantee, Interval, Method, _infinite_interval,
 )
 from replay.calibration.ranks import (
-    _exact, conformal_rank, copula_joint_scores, n_needed_for_rank, n_needed_pac, pac_rank, tail_fit,
+    _exact, conformal_rank, copula_joint_scores, copula_radii, n_needed_for_rank, n_needed_pac, pac_rank, tail_fit,
 )
 from replay.calibration.scores import _check_err_mask, _float_errors, _instance_scores
 from replay.calibration.units import unit_scores
@@ -106,13 +106,9 @@ class _Prepared:
                 "largest D1 value of a cell whose top D1 values tie (no tail scale); add calibration instances",
                 **units,
             )
-        if level < n1:
-            # q = sup{x : G(x) <= m} = the (m + 1)-th smallest D1 value, so G(e) <= m implies e <= q.
-            q = self.sorted_scores[int(level)]
-        else:
-            # in the tail: G(e) <= n1 + z* exactly when e <= x_max + beta z*, in every cell
-            assert self.tail_max is not None and self.tail_beta is not None
-            q = self.tail_max + self.tail_beta * (level - n1)
+        # q = max{e : G(e) <= level} per cell, G the interpolated CDF with its tail: G(e) <= level implies e <= q
+        assert self.tail_max is not None and self.tail_beta is not None
+        q = copula_radii(self.sorted_scores, level, (self.tail_max, self.tail_beta))
         return Interval(
             self.method, alpha, q[:, 0], q[:, 1], n1, n2, CalibrationStatus.OK, 0, guarantee=guarantee, **units
         )

@@ -211,6 +211,155 @@ def tail_excess(e: NDArrayFloat, x_max: NDArrayFloat, beta: NDArrayFloat) -> NDA
     return np.where(e > x_max, np.where(beta > 0, z, np.inf), 0.0)
 
 
+def tie_ends(sorted_ref_t: NDArrayFloat) -> NDArrayInt:
+    """Per sorted position, the count of reference values <= the value there (the 1-based end of its tie group).
+
+    Args:
+        sorted_ref_t: (C, n) reference values, each row sorted ascending.
+
+    Returns:
+        (C, n) int64; ``[1, 2, 3, 4]`` without ties, ``[1, 3, 3, 4]`` for the row ``[1, 2, 2, 3]``.
+    """
+    x = np.asarray(sorted_ref_t)
+    n = x.shape[1]
+    last = np.ones(x.shape, dtype=bool)
+    last[:, :-1] = x[:, 1:] != x[:, :-1]
+    ends = np.where(last, np.arange(1, n + 1), n)
+    return np.minimum.accumulate(ends[:, ::-1], axis=1)[:, ::-1]
+
+
+def _segment_cdf(e: NDArrayFloat, c: NDArrayInt, v_a: NDArrayFloat, v_b: NDArrayFloat, n_b: NDArrayInt) -> NDArrayFloat:
+    """The interpolated CDF on the segment from the knot (v_a, c) to the knot (v_b, n_b), v_a <= e < v_b.
+
+    One expression, shared by the copula score and its inverse (and the audit's weighted copy), so that the
+    float CDF is the same non-decreasing function everywhere: ``(e - v_a) / (v_b - v_a)`` is in [0, 1] and
+    non-decreasing in e under correct rounding, and so is ``c + (n_b - c)`` times it, which stays <= n_b.
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return c + (n_b - c) * ((e - v_a) / (v_b - v_a))
+
+
+def interp_cdf(
+    sorted_ref_t: NDArrayFloat, ends: NDArrayInt, e: NDArrayFloat, x_max: NDArrayFloat, beta: NDArrayFloat
+) -> NDArrayFloat:
+    """The copula's per-cell score ``G(e)``: D1's empirical CDF in counts, interpolated, with the fitted tail.
+
+    The knots are (0, 0) and, for each distinct reference value v, (v, #{x <= v}); ``G`` is linear between
+    consecutive knots, and beyond the largest value ``x_max`` it is ``n + (e - x_max) / beta`` (:func:`tail_fit`;
+    +inf above ``x_max`` without a tail, ``beta`` 0). So ``G`` is continuous and strictly increasing from 0 on
+    [0, x_max] (and beyond it where there is a tail), equal to the count ``#{x <= e}`` at every reference value,
+    and between ``count`` and the next knot's count elsewhere: with n values ``x_(1) < ... < x_(n)``,
+    ``G(e) = j + (e - x_(j)) / (x_(j+1) - x_(j))`` for ``x_(j) <= e < x_(j+1)``, and ``G(e) = n1 e / x_(1)``
+    below the smallest (``docs/method.md``).
+
+    Args:
+        sorted_ref_t: (C, n) reference values, each row sorted ascending (n >= 1, no NaN), all >= 0.
+        ends: (C, n) :func:`tie_ends` of ``sorted_ref_t``.
+        e: (M, C) queries >= 0 (NaN gives n: absent modes are masked by the caller).
+        x_max, beta: (C,) the tail (:func:`tail_fit`).
+
+    Returns:
+        (M, C) float64 scores in [0, inf].
+
+    Examples:
+        >>> ref = np.array([[1.0, 2.0, 3.0, 5.0]])  # tail: x_max 5, beta 2
+        >>> e = np.array([[0.5], [2.0], [2.5], [4.0], [5.0], [6.0]])
+        >>> interp_cdf(ref, tie_ends(ref), e, np.array([5.0]), np.array([2.0]))[:, 0].tolist()
+        [0.5, 2.0, 2.5, 3.5, 4.0, 4.5]
+    """
+    n_cols, n = sorted_ref_t.shape
+    e_t = np.ascontiguousarray(np.asarray(e, dtype=np.float64).T)  # (C, M): one contiguous row per cell
+    c = np.empty(e_t.shape, dtype=np.int64)  # count <= e: x_(c) <= e < x_(c+1)
+    for col in range(n_cols):
+        c[col] = np.searchsorted(sorted_ref_t[col], e_t[col], side="right")
+    inner = c < n
+    # flat indices into the (C, n) tables: the upper knot at 0-based position c, the lower one at c - 1
+    flat = np.minimum(c, n - 1) + (np.arange(n_cols) * n)[:, None]
+    ref_flat, ends_flat = sorted_ref_t.reshape(-1), ends.reshape(-1)
+    v_b = ref_flat.take(flat)
+    n_b = ends_flat.take(flat)
+    v_a = np.where(c > 0, ref_flat.take(np.maximum(flat - 1, 0)), 0.0)
+    g = _segment_cdf(e_t, c, v_a, v_b, n_b)
+    tail = n + tail_excess(e_t, np.asarray(x_max)[:, None], np.asarray(beta)[:, None])
+    return np.where(inner, g, tail).T
+
+
+def _float_bisect(g, lo: NDArrayFloat, hi: NDArrayFloat, level: NDArrayFloat) -> NDArrayFloat:
+    """The largest float64 ``e`` in [lo, hi) with ``g(e) <= level``, per cell, for g non-decreasing and
+    ``g(lo) <= level < g(hi)``: a bisection over the (ordered) bit patterns of non-negative floats, at most 64
+    halvings, all cells at once."""
+    a = np.asarray(lo, np.float64).view(np.int64).copy()
+    b = np.asarray(hi, np.float64).view(np.int64).copy()
+    while True:
+        open_ = b - a > 1
+        if not open_.any():
+            return a.view(np.float64)
+        mid = a + (b - a) // 2
+        ok = g(mid.view(np.float64)) <= level
+        a = np.where(open_ & ok, mid, a)
+        b = np.where(open_ & ~ok, mid, b)
+
+
+def copula_radii(
+    sorted_d1: NDArrayFloat, level: float, tail: tuple[NDArrayFloat, NDArrayFloat] | None = None
+) -> NDArrayFloat:
+    """The per-cell radii of a copula level: ``q_tc = max{e : G_tc(e) <= level}`` for the :func:`interp_cdf` score.
+
+    ``G`` is continuous and increasing, so ``q`` is its inverse at the level: on the segment from the knot (v_a, c)
+    to (v_b, n_b) holding the level, ``v_a + (level - c) / (n_b - c) (v_b - v_a)``; in the tail
+    ``x_max + beta (level - n1)``. It is then refined to the largest float whose computed score is <= the level
+    (a bisection over floats), so that the coverage event is the score's to the last bit: an instance whose joint
+    score is <= the level has one mode with ``|e_tc| <= q_tc`` in every cell. +inf for an infinite level, or for
+    a level above n1 in a cell without a tail (``beta`` 0).
+
+    Args:
+        sorted_d1: (n1, T, 2) sorted D1 best-mode |err| (n1 >= 1).
+        level: the rank-k unit score.
+        tail: ``(x_max, beta)``, each (T, 2), from :func:`tail_fit`; None: computed here.
+
+    Returns:
+        (T, 2) radii.
+
+    Examples:
+        >>> d1 = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0], [5.0, 1.0]])[:, None, :]  # s tail: beta 2; d: none
+        >>> copula_radii(d1, 3.5).tolist(), copula_radii(d1, 4.0).tolist(), copula_radii(d1, 4.5).tolist()
+        ([[4.0, 0.875]], [[5.000000000000001, 1.0]], [[6.000000000000001, 1.0]])
+    """
+    n1, n_steps, _ = sorted_d1.shape
+    ref = np.asarray(sorted_d1, dtype=np.float64).reshape(n1, n_steps * 2)
+    if tail is None:
+        x_max, beta = (a[0] for a in tail_fit(ref))
+    else:
+        x_max, beta = (np.asarray(a, dtype=np.float64).reshape(n_steps * 2) for a in tail)
+    ref_t = np.ascontiguousarray(ref.T)
+    ends = tie_ends(ref_t)
+    lo, hi = _radius_bracket(ref_t, ends, float(level), x_max, beta)
+    q = _float_bisect(lambda e: interp_cdf(ref_t, ends, e[None], x_max, beta)[0], lo, hi, float(level))
+    return q.reshape(n_steps, 2)
+
+
+def _radius_bracket(
+    sorted_ref_t: NDArrayFloat, ends: NDArrayInt, level: float, x_max: NDArrayFloat, beta: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Per cell, ``lo <= hi`` with ``G(lo) <= level < G(hi)`` (or ``lo == hi``, the radius itself): the knots of
+    the segment holding the level, or in the tail ``x_max`` and one tail scale beyond the analytic inverse."""
+    n_cols, n = sorted_ref_t.shape
+    cols = np.arange(n_cols)
+    if not math.isfinite(level):
+        inf = np.full(n_cols, np.inf)
+        return inf, inf
+    if level >= n:
+        # beyond x_max: bisect up to one tail scale past the analytic inverse; without a tail G jumps from n to
+        # +inf at x_max, so x_max itself
+        with np.errstate(invalid="ignore", over="ignore"):
+            hi = np.where(beta > 0, x_max + beta * (level - n + 1.0), x_max)
+        return x_max, hi
+    p = (ends <= level).sum(axis=1)  # the first position whose count exceeds the level: the upper knot (< n)
+    v_b = sorted_ref_t[cols, p]
+    v_a = np.where(p > 0, sorted_ref_t[cols, np.maximum(p - 1, 0)], np.minimum(0.0, v_b))
+    return v_a, v_b
+
+
 def copula_joint_scores(
     sorted_d1: NDArrayFloat,
     err_d2: NDArrayFloat,
@@ -218,13 +367,16 @@ def copula_joint_scores(
     rows: NDArrayInt | None = None,
     tail: tuple[NDArrayFloat, NDArrayFloat] | None = None,
 ) -> NDArrayFloat:
-    """Joint CopulaCPTS score of each D2 instance: ``min_k max_{t,c} G_tc(e_iktc)``, with D1's CDF in counts.
+    """Joint CopulaCPTS score of each D2 instance: ``min_k max_{t,c} G_tc(e_iktc)``, G D1's interpolated CDF.
 
-    ``G_tc(e)`` is the number of D1 values <= e (0..n1) up to the cell's largest D1 value ``x_max``, and beyond it
-    ``n1 + z`` with ``z = (e - x_max) / beta_tc`` the excess in tail scales (:func:`tail_fit`). ``n1 + z`` orders
-    exactly as ``n1 + 1 - exp(-z)``, the fitted tail CDF on top of the counts (``docs/method.md``), and keeps a
-    large excess exact where ``1 - exp(-z)`` would round to 1. +inf beyond ``x_max`` of a cell without a tail
-    (``beta`` 0). In-range scores are integer counts, exact whatever the blocks or the float32 input.
+    ``G_tc`` (:func:`interp_cdf`) is D1's empirical CDF in counts (0..n1), interpolated linearly between
+    consecutive D1 values and from (0, 0) to the smallest, and beyond the cell's largest D1 value ``x_max``
+    ``n1 + z`` with ``z = (e - x_max) / beta_tc`` the excess in tail scales (:func:`tail_fit`): continuous and
+    strictly increasing, so the joint scores of different D2 units (almost surely) differ and the conformal rank
+    falls on no tie. ``n1 + z`` orders exactly as ``n1 + 1 - exp(-z)``, the fitted tail CDF on top of the counts
+    (``docs/method.md``), and keeps a large excess exact where ``1 - exp(-z)`` would round to 1. +inf beyond
+    ``x_max`` of a cell without a tail (``beta`` 0). The same float64 scores whatever the blocks or the float32
+    input.
 
     Args:
         sorted_d1: (n1, T, 2) best-mode |err| of D1, sorted along axis 0 (n1 >= 1).
@@ -245,24 +397,16 @@ def copula_joint_scores(
     else:
         x_max, beta = (np.asarray(a, dtype=np.float64).reshape(n_steps * 2) for a in tail)
     ref_t = np.ascontiguousarray(ref.T)
+    ends = tie_ends(ref_t)
     out = np.empty(n2, dtype=np.float64)
     # Blocks of D2 instances bound the temporaries to about _RANK_BLOCK_ELEMENTS per array.
     for sl in _row_blocks(n2, n_modes * n_steps * 2, _RANK_BLOCK_ELEMENTS):
         e2 = err_d2[sl] if rows is None else err_d2[rows[sl]]
         m2 = mask_d2[sl] if rows is None else mask_d2[rows[sl]]
-        e = np.abs(np.asarray(e2, dtype=np.float64)).reshape(-1, n_modes, n_steps * 2)
+        e = np.abs(np.asarray(e2, dtype=np.float64)).reshape(-1, n_steps * 2)
+        cell = interp_cdf(ref_t, ends, e, x_max, beta).reshape(-1, n_modes, n_steps * 2)
         m2 = np.asarray(m2, dtype=bool)
-        score = _min_max_counts(ref_t, e, m2).astype(np.float64)
-        # Below n1 the in-range counts decide (a mode with every count < n1 beats any mode in the tail); at n1
-        # every mode has a cell at or beyond its D1 maximum, and the tail scales order them.
-        top = np.flatnonzero(score >= n1)
-        if top.size:
-            et = e[top].reshape(-1, n_steps * 2)
-            counts = _count_leq_sorted(ref_t, et)
-            cell = np.where(counts < n1, counts, n1 + tail_excess(et, x_max, beta))
-            per_mode = np.where(m2[top], cell.reshape(-1, n_modes, n_steps * 2).max(axis=2), np.inf)  # absent: never the min
-            score[top] = per_mode.min(axis=1)
-        out[sl] = score
+        out[sl] = np.where(m2, cell.max(axis=2), np.inf).min(axis=1)  # an absent mode is never the min
     return out
 
 
