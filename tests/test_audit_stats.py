@@ -177,16 +177,24 @@ def test_weighted_copula_matches_calibrate(shape):
 
 
 def test_weighted_copula_design_example():
-    """DESIGN.md's hand example: radii (5, 50) at alpha 0.6, (9, 90) at 0.4, (9.5, 95) at 0.2 (in the tail: scales
+    """DESIGN.md's hand example with the interpolated CDF (G_s(e) = e, G_d(e) = e / 10 inside D1's range; scores
+    2.5, 4.5, 8.5, 9.25): radii (4.5, 45) at alpha 0.6, (8.5, 85) at 0.4, (9.5, 95) at 0.2 (in the tail: scales
     2 and 20, the rank-4 score 9 + 0.25), infinite at 0.1 (rank 5 of 4 units)."""
     d1 = np.array([[i, 10.0 * i] for i in range(1, 10)])[:, None, None, :]
     d2 = np.array([[2.5, 15], [4.5, 45], [8.5, 25], [1.5, 95]])[:, None, None, :]
     prep = prepare_copula(d1, np.ones((9, 1), bool), d2, np.ones((4, 1), bool))
     q = weighted_copula_radii(prep, np.ones((1, 9)), np.ones((1, 4)), (0.6, 0.4, 0.2, 0.1))
-    assert q[0, 0, 0].tolist() == [5.0, 50.0] and q[0, 1, 0].tolist() == [9.0, 90.0]
-    assert q[0, 2, 0].tolist() == [9.5, 95.0] and np.isinf(q[0, 3]).all()
+    assert q[0, 0, 0].tolist() == [4.5, 45.0] and q[0, 1, 0].tolist() == [8.5, 85.0]
+    assert np.allclose(q[0, 2, 0], [9.5, 95.0], rtol=1e-15) and np.isinf(q[0, 3]).all()
+    # A resample without the D1 row (4, 40) and with (5, 50) twice: the knots (3, 3), (5, 5), so G_s(4) = 3 + 2 / 2
+    # = 4 and the rank-2 score of (4.5, 45) is 3 + 2 * 1.5 / 2 = 4.5 again: radii (4.5, 45), as on the repeated data
+    w1 = np.array([[1, 1, 1, 0, 2, 1, 1, 1, 1]])
+    q = weighted_copula_radii(prep, w1, np.ones((1, 4)), (0.6,))
+    rows = np.repeat(np.arange(9), w1[0])
+    rep = calibrate(d1[rows], np.ones((9, 1), bool), d2, np.ones((4, 1), bool), 0.6, Method.COPULA)
+    assert q[0, 0, 0].tolist() == [4.5, 45.0] == [rep.q_s_m[0], rep.q_d_m[0]]
     # A resample without the D1 row (9, 90) and with (8, 80) twice: W1 = 9, k = 3, the top values 7, 8, 8 over 6
-    # (70, 80, 80 over 60) give scales 5/3 and 50/3 above the maxima 8 and 80. The D2 scores are 2, 4,
+    # (70, 80, 80 over 60) give scales 5/3 and 50/3 above the maxima 8 and 80. The D2 scores are 2.5, 4.5,
     # 9 + 0.5 / (5/3) = 9.3 (s of (8.5, 25) in the tail) and 9 + 15 / (50/3) = 9.9; the rank 3 at alpha 0.4 is
     # 9.3, so z* = 0.3: radii (8 + 0.5, 80 + 5).
     w1 = np.array([[1, 1, 1, 1, 1, 1, 1, 2, 0]])

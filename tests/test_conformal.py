@@ -112,16 +112,19 @@ HAND_D2 = np.array([[2.5, 15.0], [4.5, 45.0], [8.5, 25.0], [1.5, 95.0]])[:, None
 HAND_M1 = np.ones((9, 1), dtype=bool)
 HAND_M2 = np.ones((4, 1), dtype=bool)
 
-# D2 joint scores r = max(G_s(e_s), G_d(e_d)) = max(2,1), max(4,4), max(8,2), max(1, 9 + z) = 2, 4, 8, 9.25: the d
-# error 95 of the last row is above D1's largest, 90, by z = 5 / 20 tail scales (the top ceil(sqrt 9) = 3 values
-# 70, 80, 90 exceed 60 by 10, 20, 30: beta_d = 20; beta_s = 2).
-# alpha 0.6: rank ceil(0.4*5) = 2 -> m = 4 -> q = 5th smallest D1 = (5, 50): G(e) <= 4 iff e < 5.
-# alpha 0.4: rank 3 -> m = 8 -> (9, 90). alpha 0.2: rank 4 -> m = 9.25, in the tail: q = x_max + beta z* =
-# (9 + 2 * 0.25, 90 + 20 * 0.25) = (9.5, 95). alpha 0.1: rank 5 > 4 units -> infinite.
+# D1's interpolated CDFs (knots (0, 0), (i, i) for s and (0, 0), (10 i, i) for d) are G_s(e) = e and
+# G_d(e) = e / 10 up to 9 and 90. D2 joint scores r = max(G_s(e_s), G_d(e_d)) = max(2.5, 1.5), max(4.5, 4.5),
+# max(8.5, 2.5), max(1.5, 9 + z) = 2.5, 4.5, 8.5, 9.25: the d error 95 of the last row is above D1's largest, 90,
+# by z = 5 / 20 tail scales (the top ceil(sqrt 9) = 3 values 70, 80, 90 exceed 60 by 10, 20, 30: beta_d = 20;
+# beta_s = 2). The radius of a level m is G's inverse, (m, 10 m) in D1's range.
+# alpha 0.6: rank ceil(0.4*5) = 2 -> m = 4.5 -> q = (4.5, 45) (DESIGN.md's step CDF gives (5, 50), docs/method.md).
+# alpha 0.4: rank 3 -> m = 8.5 -> (8.5, 85). alpha 0.2: rank 4 -> m = 9.25, in the tail: q = x_max + beta z* =
+# (9 + 2 * 0.25, 90 + 20 * 0.25) = (9.5, 95), up to the last bit (the largest float whose score is <= m).
+# alpha 0.1: rank 5 > 4 units -> infinite.
 # bonferroni / paper (T=1, K=1 so identical): 13 pooled scores, rank ceil((1 - alpha/2)(14)).
 HAND_CASES = [
-    pytest.param(Method.COPULA, 0.6, 5.0, 50.0, CalibrationStatus.OK, 0, id="copula-0.6"),
-    pytest.param(Method.COPULA, 0.4, 9.0, 90.0, CalibrationStatus.OK, 0, id="copula-0.4"),
+    pytest.param(Method.COPULA, 0.6, 4.5, 45.0, CalibrationStatus.OK, 0, id="copula-0.6"),
+    pytest.param(Method.COPULA, 0.4, 8.5, 85.0, CalibrationStatus.OK, 0, id="copula-0.4"),
     pytest.param(Method.COPULA, 0.2, 9.5, 95.0, CalibrationStatus.OK, 0, id="copula-0.2-tail"),
     pytest.param(Method.COPULA, 0.1, INF, INF, CalibrationStatus.INSUFFICIENT_DATA, 9, id="copula-0.1-inf"),
     pytest.param(Method.BONFERRONI, 0.6, 7.0, 70.0, CalibrationStatus.OK, 0, id="bonferroni-0.6-rank10"),
@@ -136,8 +139,8 @@ HAND_CASES = [
 @pytest.mark.parametrize(("method", "alpha", "q_s", "q_d", "status", "n_needed"), HAND_CASES)
 def test_hand_example(method, alpha, q_s, q_d, status, n_needed):
     iv = calibrate(HAND_D1, HAND_M1, HAND_D2, HAND_M2, alpha, method)
-    assert iv.q_s_m.tolist() == [q_s]
-    assert iv.q_d_m.tolist() == [q_d]
+    assert iv.q_s_m.tolist() == pytest.approx([q_s], rel=1e-15)
+    assert iv.q_d_m.tolist() == pytest.approx([q_d], rel=1e-15)
     assert iv.status is status
     assert iv.n_needed == n_needed
     assert (iv.n1, iv.n2, iv.method, iv.alpha, iv.fallback) == (9, 4, method, alpha, False)
@@ -145,7 +148,7 @@ def test_hand_example(method, alpha, q_s, q_d, status, n_needed):
 
 
 def test_hand_example_covers_exactly_the_d2_points_with_small_joint_score():
-    # At alpha 0.6 the region must contain the D2 points with r <= m = 4 (rows 0 and 1), and not the others.
+    # At alpha 0.6 the region must contain the D2 points with r <= m = 4.5 (rows 0 and 1), and not the others.
     iv = calibrate(HAND_D1, HAND_M1, HAND_D2, HAND_M2, 0.6, Method.COPULA)
     assert joint_covered(HAND_D2, HAND_M2, iv.q_s_m, iv.q_d_m).tolist() == [True, True, False, False]
 
@@ -183,8 +186,8 @@ def test_n_needed_is_smallest_n_with_rank_at_most_n(alpha, needed):
 
 
 def _reference_copula(e1, m1, e2, m2, alpha):
-    """Literal loop transcription of DESIGN.md steps 1-4 with the tail of docs/method.md, independent of the
-    vectorised code."""
+    """Literal loop transcription of DESIGN.md steps 1-4 with the interpolated CDF and the tail of
+    docs/method.md, independent of the vectorised code."""
     n1, _, n_steps, _ = e1.shape
     best = []
     for i in range(n1):
@@ -199,11 +202,18 @@ def _reference_copula(e1, m1, e2, m2, alpha):
             thr = col[n1 - k_top - 1] if n1 > k_top else 0.0
             x_max[t, c], beta[t, c] = col[-1], sum(x - thr for x in col[n1 - k_top:]) / k_top
 
+    def knots(t, c):
+        # (0, 0), then each distinct D1 value with the count of D1 values <= it; G is linear between them
+        col = sorted(best[:, t, c])
+        return [(0.0, 0)] + [(v, sum(1 for y in col if y <= v)) for v in sorted(set(col))]
+
     def cell_score(x, t, c):
-        count = sum(1 for j in range(n1) if best[j, t, c] <= x)
-        if count < n1 or x == x_max[t, c]:
-            return float(count)
-        return n1 + (x - x_max[t, c]) / beta[t, c] if beta[t, c] > 0 else math.inf
+        if x > x_max[t, c]:
+            return n1 + (x - x_max[t, c]) / beta[t, c] if beta[t, c] > 0 else math.inf
+        for (va, ca), (vb, cb) in zip(knots(t, c), knots(t, c)[1:]):
+            if va <= x < vb:
+                return ca + (cb - ca) * (x - va) / (vb - va)
+        return float(n1)  # x == x_max
 
     r = []
     for i in range(e2.shape[0]):
@@ -221,9 +231,15 @@ def _reference_copula(e1, m1, e2, m2, alpha):
     q = np.empty((n_steps, 2))
     for t in range(n_steps):
         for c in range(2):
-            # sup{x : G(x) <= m}: the smallest D1 value whose count exceeds m, or in the tail x_max + beta (m - n1)
-            above = [x for x in sorted(best[:, t, c]) if sum(1 for y in best[:, t, c] if y <= x) > m]
-            q[t, c] = above[0] if above else (x_max[t, c] + beta[t, c] * (m - n1) if math.isfinite(m) else math.inf)
+            # max{x : G(x) <= m}: G's inverse on the segment holding m, or in the tail x_max + beta (m - n1)
+            if not math.isfinite(m):
+                q[t, c] = math.inf
+            elif m >= n1:
+                q[t, c] = x_max[t, c] + beta[t, c] * (m - n1)
+            else:
+                va, ca, vb, cb = next((va, ca, vb, cb) for (va, ca), (vb, cb) in zip(knots(t, c), knots(t, c)[1:])
+                                      if ca <= m < cb)
+                q[t, c] = va + (m - ca) / (cb - ca) * (vb - va)
     return q
 
 
@@ -242,7 +258,7 @@ def test_copula_matches_loop_reference_with_ties(seed, alpha):
     e2[~m2] = np.nan
     iv = calibrate(e1, m1, e2, m2, alpha, Method.COPULA)
     expected = _reference_copula(e1, m1, e2, m2, alpha)
-    # in D1's range the radii are D1 values (exact); in the tail they depend on a mean (summed in another order)
+    # the same radii up to rounding (the product's are the largest float whose score is <= the level)
     np.testing.assert_allclose(iv.q_s_m, expected[:, 0], rtol=1e-12)
     np.testing.assert_allclose(iv.q_d_m, expected[:, 1], rtol=1e-12)
 
@@ -264,9 +280,9 @@ def test_copula_uses_min_over_valid_modes_on_d2():
     d1 = np.concatenate([HAND_D1, np.full((9, 2, 1, 2), np.nan)], axis=1)
     m1 = np.zeros((9, 3), bool)
     m1[:, 0] = True
-    # n2 = 1: alpha 0.5 -> rank ceil(0.5 * 2) = 1 -> m = r = count of mode 1 = 2 -> q = 3rd smallest.
+    # n2 = 1: alpha 0.5 -> rank ceil(0.5 * 2) = 1 -> m = r = mode 1's max(2.5, 2.5) = 2.5 -> q = (2.5, 25).
     iv = calibrate(d1, m1, d2, m2, 0.5, Method.COPULA)
-    assert (iv.q_s_m.tolist(), iv.q_d_m.tolist()) == ([3.0], [30.0])
+    assert (iv.q_s_m.tolist(), iv.q_d_m.tolist()) == ([2.5], [25.0])
 
 
 @pytest.mark.parametrize(
@@ -342,8 +358,9 @@ def test_small_sample_status(method, alpha, n1, n2, status, n_needed):
 # ----------------------------------------------------------------------------------------------------------
 
 # n1 = 4, one step: D1 s = 1, 2, 3, 5 (tail: the top ceil(sqrt 4) = 2 values exceed x_(2) = 2 by 1 and 3, so
-# beta_s = 2 above x_max = 5) and d = 1, 1, 1, 1 (beta_d = 0: no tail). Five D2 units, one instance each, d < 1
-# (G_d = 0): s = 0.5 -> G = 0; 2.5 -> 2; 4 -> 3; 6 -> 4 + (6 - 5) / 2 = 4.5; 9 -> 4 + (9 - 5) / 2 = 6.
+# beta_s = 2 above x_max = 5) and d = 1, 1, 1, 1 (beta_d = 0: no tail; one knot (1, 4), so G_d(e) = 4 e below
+# 1). Five D2 units, one instance each: s = 0.5 -> G_s = 0.5; 2.5 -> 2.5; 4 -> 3 + (4 - 3) / 2 = 3.5;
+# 6 -> 4 + (6 - 5) / 2 = 4.5; 9 -> 4 + (9 - 5) / 2 = 6, and G_d = 4 d = 0, 2, 2, 0.8, 0.4 below them.
 TAIL_D1 = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0], [5.0, 1.0]])[:, None, None, :]
 TAIL_D2 = np.array([[0.5, 0.0], [2.5, 0.5], [4.0, 0.5], [6.0, 0.2], [9.0, 0.1]])[:, None, None, :]
 
@@ -366,18 +383,20 @@ def test_tail_fit_is_the_mean_excess_of_the_top_sqrt_n_values():
 
 
 @pytest.mark.parametrize(
-    ("alpha", "q_s"),
+    ("alpha", "q_s", "q_d"),
     [
-        pytest.param(0.5, 5.0, id="rank3-in-range"),  # rank ceil(0.5 * 6) = 3: m = 3 -> the 4th D1 value, 5
-        pytest.param(0.4, 5.0 + 2.0 * 0.5, id="rank4-tail"),  # rank ceil(0.6 * 6) = 4: m = 4.5 -> 5 + 2 * 0.5
-        pytest.param(0.3, 5.0 + 2.0 * 2.0, id="rank5-tail"),  # rank ceil(0.7 * 6) = 5: m = 6 -> 5 + 2 * 2
+        # rank ceil(0.5 * 6) = 3: m = 3.5 -> s: 3 + 0.5 (5 - 3) = 4, d: 3.5 / 4 = 0.875 (below the tied D1 values)
+        pytest.param(0.5, 4.0, 0.875, id="rank3-in-range"),
+        pytest.param(0.4, 5.0 + 2.0 * 0.5, 1.0, id="rank4-tail"),  # rank ceil(0.6 * 6) = 4: m = 4.5 -> 5 + 2 * 0.5
+        pytest.param(0.3, 5.0 + 2.0 * 2.0, 1.0, id="rank5-tail"),  # rank ceil(0.7 * 6) = 5: m = 6 -> 5 + 2 * 2
     ],
 )
-def test_copula_radius_in_the_tail_is_x_max_plus_beta_times_the_excess(alpha, q_s):
+def test_copula_radius_in_the_tail_is_x_max_plus_beta_times_the_excess(alpha, q_s, q_d):
     m = np.ones((5, 1), bool)
     iv = calibrate(TAIL_D1, np.ones((4, 1), bool), TAIL_D2, m, alpha, Method.COPULA)
     assert iv.status is CalibrationStatus.OK and iv.guarantee is Guarantee.MARGINAL
-    assert iv.q_s_m.tolist() == [q_s] and iv.q_d_m.tolist() == [1.0]  # the tail-less cell keeps x_max
+    # in the tail the tail-less cell keeps x_max
+    assert iv.q_s_m.tolist() == pytest.approx([q_s], rel=1e-15) and iv.q_d_m.tolist() == [q_d]
     # the coverage event is the score's: exactly the D2 points whose score is at most the level are covered
     rank = math.ceil((1 - alpha) * 6)
     assert joint_covered(TAIL_D2, m, iv.q_s_m, iv.q_d_m).tolist() == [i < rank for i in range(5)]
@@ -410,14 +429,14 @@ def test_copula_tail_under_pac_and_agent_coverage():
     out = calibrate_scenarios(err, mask, scen, ["normal_driving"], np.arange(4), np.arange(4, 10), [0.3], Method.COPULA,
                               units=units, coverage=Coverage.AGENT)
     iv = out[(POOLED_SCENARIO, 0.3)]
-    # agent scores 0, 2, 3, 4.5, max(6, 4.5) = 6: rank 5 of 5 -> 6 -> s radius 5 + 2 * 2 = 9
+    # agent scores 0.5, 2.5, 3.5, 4.5, max(6, 4.5) = 6: rank 5 of 5 -> 6 -> s radius 5 + 2 * 2 = 9
     assert (iv.n_units, iv.q_s_m.tolist(), iv.q_d_m.tolist()) == (5, [9.0], [1.0])
     # PAC at delta 0.6: the smallest k with P(Bin(5, 0.7) >= k) <= 0.6 is 4 (0.528; k = 3: 0.837) -> 4.5 -> 5 + 2 * 0.5
     out = calibrate_scenarios(err, mask, scen, ["normal_driving"], np.arange(4), np.arange(4, 10), [0.3], Method.COPULA,
                               units=units, coverage=Coverage.AGENT, guarantee=Guarantee.PAC, delta=0.6)
     iv = out[(POOLED_SCENARIO, 0.3)]
     assert pac_rank(5, 0.3, 0.6) == 4
-    assert (iv.guarantee, iv.q_s_m.tolist(), iv.q_d_m.tolist()) == (Guarantee.PAC, [6.0], [1.0])
+    assert (iv.guarantee, iv.q_d_m.tolist()) == (Guarantee.PAC, [1.0]) and iv.q_s_m[0] == pytest.approx(6.0, rel=1e-15)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -931,9 +950,10 @@ def test_copula_joint_scores_of_rows_equal_those_of_the_gathered_rows():
     e32 = err.astype(np.float32)
     got = copula_joint_scores(sorted_d1, e32, mask, rows=rows)
     np.testing.assert_array_equal(got, copula_joint_scores(sorted_d1, e32[rows].astype(np.float64), mask[rows]))
-    assert got.min() >= 0 and np.unique(got).size > 10
-    in_range = got < 100  # counts there; above D1's largest value, 100 + the excess in tail scales
-    assert np.array_equal(got[in_range], np.round(got[in_range])) and (~in_range).any()
+    # the interpolated CDF is continuous: every D2 instance has its own score (the step CDF tied them on counts)
+    assert got.min() >= 0 and np.unique(got).size == got.size
+    in_range = got < 100  # above D1's largest value, 100 + the excess in tail scales
+    assert in_range.any() and (~in_range).any()
 
 
 def test_bad_rows_are_named_by_their_position_in_d1_or_d2():

@@ -161,7 +161,7 @@ def test_unit_scores_instance_with_cell_axes_draws_one_whole_instance():
 
 
 def test_unit_scores_integer_scores_and_edge_cases():
-    counts = np.array([4, 9, 2, 2], dtype=np.int64)  # copula joint scores are integer counts
+    counts = np.array([4, 9, 2, 2], dtype=np.int64)  # integer scores keep their dtype
     units = np.array([1, 1, 5, 5])
     assert unit_scores(counts, units, Coverage.AGENT, None).tolist() == [9, 2]
     assert unit_scores(counts, units, Coverage.INSTANCE, np.random.default_rng(0)).dtype == np.int64
@@ -234,10 +234,11 @@ def test_estimate_coverage_of_no_unit_is_nan():
 # The copula ranked over units, by hand
 # ----------------------------------------------------------------------------------------------------------
 
-# D1: the nine values (i, 10 i), i = 1..9 (one mode, T = 1). The joint score of a D2 instance is
-# r = max(#D1_s <= e_s, #D1_d <= e_d); the radius for score m is the (m + 1)-th smallest D1 value (m+1, 10(m+1)).
-# D2 unit A: 50 identical instances (2.5, 15) -> r = max(2, 1) = 2   (the parked car: many, near-zero)
-# D2 unit B: (4.5, 45) -> 4, (4.5, 45) -> 4, (3.5, 65) -> max(3, 6) = 6   (the mover: few, large)
+# D1: the nine values (i, 10 i), i = 1..9 (one mode, T = 1). D1's interpolated CDFs (knots (0, 0), (i, i) and
+# (0, 0), (10 i, i)) are G_s(e) = e and G_d(e) = e / 10 up to 9 and 90, so the joint score of a D2 instance is
+# r = max(e_s, e_d / 10), and the radius for a level m is (m, 10 m).
+# D2 unit A: 50 identical instances (2.5, 15) -> r = max(2.5, 1.5) = 2.5   (the parked car: many, near-zero)
+# D2 unit B: (4.5, 45) -> 4.5, (4.5, 45) -> 4.5, (3.5, 65) -> max(3.5, 6.5) = 6.5   (the mover: few, large)
 _D1 = np.array([[i, 10.0 * i] for i in range(1, 10)])
 _A = np.tile([2.5, 15.0], (50, 1))
 _B = np.array([[4.5, 45.0], [4.5, 45.0], [3.5, 65.0]])
@@ -257,30 +258,31 @@ def test_copula_ranks_units_not_instances_by_hand():
     # Two D2 units: at alpha 0.5 the rank is ceil(0.5 * 3) = 2 of 2, at alpha 0.7 ceil(0.3 * 3) = 1 of 2.
     assert (conformal_rank(2, 0.5), conformal_rank(2, 0.7)) == (2, 1)
     agent = _units_cal([0.5, 0.7], units=UNIT_KEYS, coverage=Coverage.AGENT)
-    # agent: unit scores max(2) = 2 and max(4, 4, 6) = 6 -> rank 2 is 6 -> radius (7, 70); rank 1 is 2 -> (3, 30)
+    # agent: unit scores max(2.5) = 2.5 and max(4.5, 4.5, 6.5) = 6.5 -> rank 2 is 6.5 -> radius (6.5, 65); rank 1
+    # is 2.5 -> (2.5, 25)
     iv = agent[(POOLED_SCENARIO, 0.5)]
-    assert (iv.q_s_m.tolist(), iv.q_d_m.tolist(), iv.n_units, iv.n2) == ([7.0], [70.0], 2, 53)
+    assert (iv.q_s_m.tolist(), iv.q_d_m.tolist(), iv.n_units, iv.n2) == ([6.5], [65.0], 2, 53)
     assert (iv.status, iv.guarantee, iv.coverage) == (CalibrationStatus.OK, Guarantee.MARGINAL, Coverage.AGENT)
-    assert agent[(POOLED_SCENARIO, 0.7)].q_s_m.tolist() == [3.0]
+    assert agent[(POOLED_SCENARIO, 0.7)].q_s_m.tolist() == [2.5]
     assert agent[("x", 0.5)] == iv  # the one class is the pooled cell
-    # Ranked over the 53 instances (every instance its own unit), the parked car's 50 scores of 2 decide:
-    # rank ceil(0.5 * 54) = 27 is 2 -> radius (3, 30), which covers none of the mover's predictions.
+    # Ranked over the 53 instances (every instance its own unit), the parked car's 50 scores of 2.5 decide:
+    # rank ceil(0.5 * 54) = 27 is 2.5 -> radius (2.5, 25), which covers none of the mover's predictions.
     instances = _units_cal([0.5])[(POOLED_SCENARIO, 0.5)]
-    assert (instances.q_s_m.tolist(), instances.q_d_m.tolist(), instances.n_units) == ([3.0], [30.0], 53)
+    assert (instances.q_s_m.tolist(), instances.q_d_m.tolist(), instances.n_units) == ([2.5], [25.0], 53)
 
 
 def test_copula_instance_coverage_draws_one_instance_per_unit_by_hand():
-    # instance: unit A always gives 2; unit B gives 4 (two of its three instances) or 6. The rank-2 score is
-    # then 4 or 6, so the radius is (5, 50) with probability 2/3 and (7, 70) with probability 1/3.
+    # instance: unit A always gives 2.5; unit B gives 4.5 (two of its three instances) or 6.5. The rank-2 score
+    # is then 4.5 or 6.5, so the radius is (4.5, 45) with probability 2/3 and (6.5, 65) with probability 1/3.
     radii = []
     for seed in range(300):
         iv = _units_cal([0.5, 0.7], units=UNIT_KEYS, seed=seed)
-        assert iv[(POOLED_SCENARIO, 0.7)].q_s_m.tolist() == [3.0]  # rank 1 is unit A's 2 whatever B draws
+        assert iv[(POOLED_SCENARIO, 0.7)].q_s_m.tolist() == [2.5]  # rank 1 is unit A's 2.5 whatever B draws
         q = iv[(POOLED_SCENARIO, 0.5)]
         assert q.coverage is Coverage.INSTANCE and q.n_units == 2
         radii.append((q.q_s_m[0], q.q_d_m[0]))
-    assert set(radii) == {(5.0, 50.0), (7.0, 70.0)}
-    share = np.mean([r == (5.0, 50.0) for r in radii])
+    assert set(radii) == {(4.5, 45.0), (6.5, 65.0)}
+    share = np.mean([r == (4.5, 45.0) for r in radii])
     assert abs(share - 2 / 3) < 0.1  # SE 0.027
     assert _units_cal([0.5], units=UNIT_KEYS, seed=3) == _units_cal([0.5], units=UNIT_KEYS, seed=3)
 

@@ -2,8 +2,8 @@
 last bit where the arithmetic is the same; to the optimiser's tolerance for the reliability fits).
 
 The previous implementations are written out here, as they were, in their plain form: one set of radii at a time
-(coverage, union area), a count per (mode, cell) then the min-max (copula ranks), a pseudo-inverse per grid point
-(the fits' start screen), ``scipy.optimize.curve_fit`` (the refinement), one cell at a time (the discriminator).
+(coverage, union area), a count per (mode, cell) then the min-max (the floor of the copula ranks), a
+pseudo-inverse per grid point (the fits' start screen), ``scipy.optimize.curve_fit`` (the refinement), one cell at a time (the discriminator).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from scipy.optimize import curve_fit
 
 from replay import jit, metrics
-from replay.calibration.ranks import _count_leq_sorted, _min_max_counts, copula_joint_scores
+from replay.calibration.ranks import _count_leq_sorted, copula_joint_scores, interp_cdf, tail_fit, tie_ends
 from replay.reliability import Family, RiskConfig, discriminate, discriminate_many, fit_reliability, fit_reliability_many
 from replay.reliability.scaled_models import _KERNELS
 from replay.reliability.varpro import grid_sse, refine, solve_linear
@@ -88,39 +88,60 @@ def test_union_areas_hand_case() -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Calibration: the copula score's min-max by binary search = the counts' min-max
+# Calibration: the copula score's interpolated CDF against np.interp, and its floor against the counts' min-max
 # ---------------------------------------------------------------------------------------------------------------
 
 
 def _counted(sorted_d1: np.ndarray, e: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The previous computation: every (mode, cell) count, the max over cells, the min over the valid modes."""
+    """The step CDF's score: every (mode, cell) count, the max over cells, the min over the valid modes."""
     n1, cells = sorted_d1.shape[0], sorted_d1.shape[1] * sorted_d1.shape[2]
     counts = _count_leq_sorted(sorted_d1.reshape(n1, cells).T.copy(), e.reshape(-1, cells)).reshape(e.shape[0], -1, cells)
     return np.where(mask, counts.max(axis=2), n1 + 1).min(axis=1)
 
 
 def test_copula_ranks_hand_case() -> None:
-    # DESIGN.md's example: D1 rows (i, 10 i), D2 rows' counts 2, 4, 8 and 9 (the d error 95 is above every D1 value)
+    # DESIGN.md's example: D1 rows (i, 10 i), so G_s(e) = e and G_d(e) = e / 10 inside D1's range; D2 rows' scores
+    # 2.5, 4.5, 8.5 and 9.25 (the d error 95 is above every D1 value: 9 + (95 - 90) / 20, docs/method.md)
     d1 = np.sort(np.array([[i, 10.0 * i] for i in range(1, 10)]), axis=0)[:, None, :]
     d2 = np.array([[2.5, 15], [4.5, 45], [8.5, 25], [1.5, 95]])[:, None, None, :]
     got = copula_joint_scores(d1, d2, np.ones((4, 1), bool))
-    assert got[:3].tolist() == [2, 4, 8]
-    assert got[3] > 9  # beyond every D1 value of its d cell: n1 plus the excess in tail scales (docs/method.md)
+    assert got.tolist() == [2.5, 4.5, 8.5, 9.25]
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_min_max_counts_equal_the_counts(seed: int) -> None:
+def test_interp_cdf_is_np_interp_through_the_knots(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    n1, n2, k, t = int(rng.integers(1, 60)), 50, 3, 4
-    sorted_d1 = np.sort(np.round(np.abs(rng.normal(size=(n1, t, 2))), 1), axis=0)  # ties in D1 and with D2
-    e = np.round(np.abs(rng.normal(size=(n2, k, t, 2))), 1)
-    e[0, :, 1, 0] = 10.0  # above every D1 value: count n1
-    e[1, 0, 0, 0] = np.nan  # NaN counts as n1
+    n1, n2, cells = int(rng.integers(1, 60)), 200, 6
+    ref = np.sort(np.round(np.abs(rng.normal(size=(n1, cells))), 1), axis=0)  # ties, and zeros
+    e = np.round(np.abs(rng.normal(size=(n2, cells))) * 1.2, 2)  # ties with the D1 values, below and above them
+    x_max, beta = (a[0] for a in tail_fit(ref))
+    got = interp_cdf(np.ascontiguousarray(ref.T), tie_ends(np.ascontiguousarray(ref.T)), e, x_max, beta)
+    for c in range(cells):  # the knots (0, 0) and (v, #{x <= v}) for each distinct v (v = 0 replaces (0, 0))
+        v = np.unique(ref[:, c])
+        xp = np.r_[0.0, v] if v[0] > 0 else v
+        fp = np.r_[0.0, np.searchsorted(ref[:, c], v, side="right")] if v[0] > 0 else np.searchsorted(ref[:, c], v, side="right")
+        inside = e[:, c] <= x_max[c]
+        np.testing.assert_allclose(got[inside, c], np.interp(e[inside, c], xp, fp), rtol=1e-13, atol=1e-13)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tail = np.where(beta[c] > 0, n1 + (e[~inside, c] - x_max[c]) / beta[c], np.inf)
+        np.testing.assert_array_equal(got[~inside, c], tail)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_interpolated_score_floor_is_the_counts_min_max(seed: int) -> None:
+    # Without ties in D1, G lies in [count, count + 1) inside D1's range, and floor commutes with min and max.
+    rng = np.random.default_rng(seed)
+    n1, n2, k, t = int(rng.integers(2, 60)), 50, 3, 4
+    sorted_d1 = np.sort(np.abs(rng.normal(size=(n1, t, 2))), axis=0)
+    e = np.abs(rng.normal(size=(n2, k, t, 2))) * 0.8
     mask = rng.random((n2, k)) < 0.7
     mask[np.arange(n2), rng.integers(0, k, n2)] = True
-    got = _min_max_counts(sorted_d1.reshape(n1, 2 * t).T.copy(), e.reshape(n2, k, 2 * t), mask)
-    np.testing.assert_array_equal(got, _counted(sorted_d1, e, mask))
-    assert got[0] == n1 or not mask[0].all()
+    got = copula_joint_scores(sorted_d1, e, mask)
+    counted = _counted(sorted_d1, e, mask)
+    in_range = counted < n1
+    assert in_range.sum() > 10
+    np.testing.assert_array_equal(np.floor(got[in_range]), counted[in_range])
+    assert (got[~in_range] >= n1).all()
 
 
 # ---------------------------------------------------------------------------------------------------------------

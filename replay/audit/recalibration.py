@@ -25,7 +25,7 @@ from fractions import Fraction
 import numpy as np
 
 from replay.calibration import Coverage, Guarantee, best_mode_abs_err
-from replay.calibration.ranks import _count_leq, pac_rank, tail_excess, tail_fit
+from replay.calibration.ranks import _count_leq, _float_bisect, _segment_cdf, pac_rank, tail_excess, tail_fit, tie_ends
 from replay.calibration.units import unit_index, unit_scores
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -143,11 +143,14 @@ def weighted_copula_radii(
     """CopulaCPTS radii under instance weights, for many resamples at once.
 
     With integer weights (bootstrap counts) the weighted calibration is the unweighted one on the multiset:
-    ``F_tc(x)`` is the weight of the D1 values ``<= x`` up to the multiset's largest value, and ``W1 + z`` beyond
-    it, ``z`` the excess in scales of the tail fitted to the multiset (``replay.calibration.ranks.tail_fit``);
-    the joint score of a D2 instance is ``min_k max_tc F_tc(e_iktc)``; the level ``m`` is the weighted
-    ``ceil((1 - alpha)(W2 + 1))``-th smallest score (W2 the total D2 weight); and ``q_tc = sup{x : F_tc(x) <= m}``,
-    the first sorted D1 value where the cumulative weight exceeds ``m``, or ``x_max + beta (m - W1)`` in the tail.
+    ``F_tc(x)`` is the multiset's interpolated CDF (``replay.calibration.ranks.interp_cdf``: the weight of the D1
+    values ``<= x`` at each value present, linear between consecutive values present and from (0, 0)) up to the
+    multiset's largest value, and ``W1 + z`` beyond it, ``z`` the excess in scales of the tail fitted to the
+    multiset (``replay.calibration.ranks.tail_fit``); the joint score of a D2 instance is
+    ``min_k max_tc F_tc(e_iktc)``; the level ``m`` is the weighted ``ceil((1 - alpha)(W2 + 1))``-th smallest score
+    (W2 the total D2 weight); and ``q_tc = max{x : F_tc(x) <= m}``, F's inverse on the segment holding ``m`` (or
+    ``x_max + beta (m - W1)`` in the tail), refined to the last float as ``replay.calibration.ranks.copula_radii``
+    does.
     Infinite when the rank exceeds W2 or ``m`` lies beyond a cell without a tail, as in ``replay.calibration``. With all weights 1 this is exactly ``replay.calibration.calibrate`` (every D2
     instance its own unit) or, with a unit-level ``prep``, the cell of ``calibrate_scenarios``. With a
     unit-level ``prep`` the D2 scores are the units' (see :func:`prepare_copula`), each weighted by its unit's
@@ -179,21 +182,27 @@ def weighted_copula_radii(
         order_u = np.argsort(prep.unit_of, kind="stable")
         starts_u = np.flatnonzero(np.r_[True, prep.unit_of[order_u][1:] != prep.unit_of[order_u][:-1]])
     cells = np.arange(c)
-    # int32 CDF values and two float64 temporaries per D2 score; the D1 weights, their sums and the tail fit's
-    # temporaries per D1 value
-    block = max(1, min(_CHUNK_ELEMENTS // max(1, 3 * n2 * k * c), _CHUNK_ELEMENTS // max(1, 4 * n1 * c)))
+    ends = tie_ends(np.ascontiguousarray(prep.sorted_d1.T)).T  # (n1, C) count <= each sorted value, unweighted
+    # the first sorted position of each value's tie group
+    starts = np.where(np.r_[np.ones((1, c), bool), prep.sorted_d1[1:] != prep.sorted_d1[:-1]], np.arange(n1)[:, None], 0)
+    starts = np.maximum.accumulate(starts, axis=0)
+    # int32 CDF values and about eight float64 temporaries per D2 score; the D1 weights, their sums, the
+    # present-value tables and the tail fit's temporaries per D1 value
+    block = max(1, min(_CHUNK_ELEMENTS // max(1, 8 * n2 * k * c), _CHUNK_ELEMENTS // max(1, 8 * n1 * c)))
     for start in range(0, r_total, block):  # blocks of resamples bound memory; each block is vectorised
         sl = slice(start, start + block)
         rb = w1i[sl].shape[0]
+        w_sorted = w1i[sl][:, prep.order_d1]  # (rb, n1, C) weight of each sorted value
         cum = np.zeros((rb, n1 + 1, c), dtype=np.int32)
-        np.cumsum(w1i[sl][:, prep.order_d1], axis=1, out=cum[:, 1:])  # (rb, n1, C) weight up to each sorted value
+        np.cumsum(w_sorted, axis=1, out=cum[:, 1:])  # (rb, n1, C) weight up to each sorted value
         total1 = cum[:, -1, 0].astype(np.int64)
-        x_max, beta = tail_fit(prep.sorted_d1, w1i[sl][:, prep.order_d1])  # (rb, C) each
-        cdf = cum[:, prep.counts_d2, cells]  # (rb, n2, K, C) weighted F at every score, in range
-        in_tail = cdf >= total1[:, None, None, None]
-        cell = np.where(in_tail, total1[:, None, None, None] + tail_excess(prep.abs_d2[None], x_max[:, None, None], beta[:, None, None]), cdf)
+        x_max, beta = tail_fit(prep.sorted_d1, w_sorted)  # (rb, C) each
+        tabs = _present_tables(w_sorted > 0, cum, prep.sorted_d1, ends)
+        r_idx = np.arange(rb)[:, None, None, None]
+        cell = _weighted_cdf(tabs, prep.abs_d2[None], prep.counts_d2[None], r_idx, cells, total1[:, None, None, None],
+                             x_max[:, None, None], beta[:, None, None])  # (rb, n2, K, C)
         per_mode = np.where(prep.mask_d2[None], cell.max(axis=3), np.inf)
-        del cdf, in_tail, cell
+        del cell
         score = per_mode.min(axis=2)  # (rb, n2)
         if prep.unit_of is not None:
             score = np.maximum.reduceat(score[:, order_u], starts_u, axis=1)  # (rb, U)
@@ -207,14 +216,76 @@ def weighted_copula_radii(
             pos = np.argmax(cw >= need[:, None], axis=1)
             m = s_sorted[np.arange(rb), pos]
             ok &= np.isfinite(m)
-            above = cum[:, 1:, :] > m[:, None, None]  # (rb, n1, C)
-            j = np.argmax(above, axis=1)  # first sorted D1 value whose cumulative weight exceeds m
-            with np.errstate(invalid="ignore"):
-                tail_q = x_max + beta * (m - total1)[:, None]  # the level in the tail: G(e) <= m iff e <= this
-            q = np.where(above.any(axis=1), prep.sorted_d1[j, cells[None, :]], tail_q)  # (rb, C)
-            q = np.where(ok[:, None], q, np.inf)
-            out[sl, a_i] = q.reshape(rb, t, 2)
+            m = np.where(ok, m, 0.0)
+            lo, hi = _weighted_bracket(tabs, cum, starts, prep.sorted_d1, m, total1, x_max, beta)
+            r2 = np.arange(rb)[:, None]
+
+            def g(e: NDArrayFloat) -> NDArrayFloat:
+                counts = np.stack([np.searchsorted(prep.sorted_d1[:, j], e[:, j], side="right") for j in range(c)], axis=1)
+                return _weighted_cdf(tabs, e, counts, r2, cells, total1[:, None], x_max, beta)
+
+            q = _float_bisect(g, np.where(ok[:, None], lo, 0.0), np.where(ok[:, None], hi, 0.0), m[:, None])
+            out[sl, a_i] = np.where(ok[:, None], q, np.inf).reshape(rb, t, 2)
     return out
+
+
+def _present_tables(present: NDArrayBool, cum: np.ndarray, x: NDArrayFloat, ends: NDArrayInt) -> tuple[np.ndarray, ...]:
+    """Per resample and cell, the knots of the multiset's interpolated CDF as lookups by sorted position p.
+
+    Args:
+        present: (rb, n1, C) True where the sorted value has weight > 0.
+        cum: (rb, n1 + 1, C) weight of the sorted positions < p.
+        x: (n1, C) the sorted values; ends: (n1, C) their unweighted tie ends (``tie_ends``).
+
+    Returns:
+        ``(prev, nxt, cum, x, ends)``: ``prev`` (rb, n1 + 1, C) the largest present position < p (-1: none),
+        ``nxt`` (rb, n1 + 1, C) the smallest present position >= p (n1: none), and the inputs.
+    """
+    rb, n1, c = present.shape
+    pos = np.arange(n1)[None, :, None]
+    prev = np.full((rb, n1 + 1, c), -1, np.int64)
+    prev[:, 1:] = np.maximum.accumulate(np.where(present, pos, -1), axis=1)
+    nxt = np.full((rb, n1 + 1, c), n1, np.int64)
+    nxt[:, :-1] = np.minimum.accumulate(np.where(present, pos, n1)[:, ::-1], axis=1)[:, ::-1]
+    return prev, nxt, cum, x, ends
+
+
+def _weighted_cdf(tabs: tuple[np.ndarray, ...], e: NDArrayFloat, counts: NDArrayInt, r_idx: NDArrayInt,
+                  cells: NDArrayInt, total1: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat) -> NDArrayFloat:
+    """The multiset's interpolated CDF at ``e`` (``counts``: the unweighted count <= e per cell), broadcast over
+    ``r_idx`` (resamples); the same float expression as ``replay.calibration.ranks.interp_cdf``, so unit weights
+    give its scores to the bit."""
+    prev, nxt, cum, x, ends = tabs
+    n1 = x.shape[0]
+    c_w = cum[r_idx, counts, cells]  # weight <= e
+    lower = prev[r_idx, counts, cells]  # the largest value present <= e
+    upper = nxt[r_idx, counts, cells]  # the smallest value present > e
+    inner = upper < n1
+    up = np.minimum(upper, n1 - 1)
+    v_b = x[up, cells]
+    n_b = cum[r_idx, ends[up, cells], cells]  # weight <= v_b
+    v_a = np.where(lower >= 0, x[np.maximum(lower, 0), cells], 0.0)
+    g = _segment_cdf(e, c_w, v_a, v_b, n_b)
+    return np.where(inner, g, total1 + tail_excess(e, x_max, beta))
+
+
+def _weighted_bracket(tabs: tuple[np.ndarray, ...], cum: np.ndarray, starts: NDArrayInt, x: NDArrayFloat,
+                      m: NDArrayFloat, total1: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat
+                      ) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Per resample and cell, the knots of the segment holding the level ``m`` (rb,), or in the tail ``x_max`` and
+    one tail scale beyond the analytic inverse, as ``replay.calibration.ranks._radius_bracket`` brackets it."""
+    prev = tabs[0]
+    rb, _, c = cum.shape
+    cells = np.arange(c)[None, :]
+    r2 = np.arange(rb)[:, None]
+    j = np.argmax(cum[:, 1:, :] > m[:, None, None], axis=1)  # (rb, C) the first value whose cumulative weight > m
+    v_b = x[j, cells]
+    below = prev[r2, starts[j, cells], cells]  # the largest value present below v_b's tie group
+    v_a = np.where(below >= 0, x[np.maximum(below, 0), cells], np.minimum(0.0, v_b))
+    in_tail = (m >= total1)[:, None]
+    with np.errstate(invalid="ignore", over="ignore"):
+        hi_tail = np.where(beta > 0, x_max + beta * (m - total1 + 1.0)[:, None], x_max)
+    return np.where(in_tail, x_max, v_a), np.where(in_tail, hi_tail, v_b)
 
 
 def critical_time_from_radii(q_sd_m: NDArrayFloat, c: float, r: float, step_s: float) -> NDArrayFloat:

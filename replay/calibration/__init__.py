@@ -2,17 +2,18 @@
 
 Three methods share one interface (``calibrate`` / ``calibrate_scenarios``):
 
-- ``Method.COPULA``: the exact multimodal CopulaCPTS of DESIGN.md "Calibration". D1 gives, per step t and
-  direction c, the empirical CDF ``G_tc`` of the best mode's |err| in counts 0..n1, continued above the cell's
-  largest D1 value by an exponential tail fitted to its top values (``ranks.tail_fit``). On D2 the joint score of
-  instance i is ``r_i = min_k max_{t,c} G_tc(e_iktc)``, one scalar consistent with the joint-coverage event "one
-  mode inside every box"; a unit contributes one score (``units``). With ``s*`` the rank-k smallest unit score
-  (``ceil((1 - alpha)(n + 1))``, or the PAC rank), the radius is ``q_tc = sup{x : G_tc(x) <= s*}``: the
-  ``(s* + 1)``-th smallest D1 value of the cell inside its range, ``x_max + beta z*`` in the tail. Then
-  ``r <= s*`` implies ``e_tc <= q_tc`` for one mode at every (t, c), so coverage ``>= 1 - alpha`` holds in
-  finite samples when the units are exchangeable (``docs/method.md``), whatever the tail model. (Taking instead
-  the smallest x with ``G(x) >= s*`` would leave D2 points with ``r = s*`` outside; DESIGN.md's hand example,
-  radii (5, 50) at alpha 0.6, fixes the reading used here.)
+- ``Method.COPULA``: the multimodal CopulaCPTS of DESIGN.md "Calibration". D1 gives, per step t and direction
+  c, the empirical CDF ``G_tc`` of the best mode's |err| in counts 0..n1, interpolated linearly between
+  consecutive D1 values (``ranks.interp_cdf``) and continued above the cell's largest D1 value by an exponential
+  tail fitted to its top values (``ranks.tail_fit``): continuous and strictly increasing, where DESIGN.md's is a
+  step function (``docs/method.md`` says why). On D2 the joint score of instance i is
+  ``r_i = min_k max_{t,c} G_tc(e_iktc)``, one scalar consistent with the joint-coverage event "one mode inside
+  every box"; a unit contributes one score (``units``). With ``s*`` the rank-k smallest unit score
+  (``ceil((1 - alpha)(n + 1))``, or the PAC rank), the radius is ``q_tc = max{x : G_tc(x) <= s*}``, G's inverse
+  (``ranks.copula_radii``). Then ``r <= s*`` exactly when ``e_tc <= q_tc`` for one mode at every (t, c), so
+  coverage ``>= 1 - alpha`` holds in finite samples when the units are exchangeable (``docs/method.md``),
+  whatever the interpolation or the tail model. DESIGN.md's hand example gives radii (4.5, 45) at alpha 0.6
+  here, (5, 50) with its step CDF.
 - ``Method.BONFERRONI``: per (t, c) split-conformal quantile of the best mode's |err| at level
   ``alpha / (2T)``, on D1 and D2 pooled (the union bound needs no second split). Valid, but wide.
 - ``Method.PAPER``: the source paper's scheme: per (t, c) the minimum over modes of |err|, quantile at
@@ -22,7 +23,8 @@ Three methods share one interface (``calibrate`` / ``calibrate_scenarios``):
 Modules:
     ``intervals``: ``Interval`` (one (scenario, alpha) result), ``Method``, ``CalibrationStatus``.
     ``scores``: per-instance scores (best mode, minimum over modes) and the checks of the error arrays.
-    ``ranks``: exact conformal ranks (marginal and PAC), empirical-CDF counts, the tail fit, the copula joint scores.
+    ``ranks``: exact conformal ranks (marginal and PAC), empirical-CDF counts, the interpolated CDF and the tail fit,
+        the copula joint scores and radii.
     ``units``: one score per independent unit (a random instance's, or the largest), coverage per unit.
     ``methods``: ``calibrate`` and ``calibrate_scenarios``.
     ``fileformat``: ``CalibrationSet``, ``CalibrationFile``, their JSON form (files: ``replay.io.calibration_file``).

@@ -34,8 +34,8 @@ class _Prepared:
 
     sorted_scores: (n_ref, T, 2) D1 best-mode |err| sorted along axis 0 (copula); else the per-cell unit scores
         (U, T, 2) of D1 u D2, each cell sorted: best-mode |err| (bonferroni), per-step min-over-modes |err| (paper).
-    unit_scores: (U,) sorted copula joint scores of the D2 units (``copula_joint_scores``: counts 0..n1 inside
-        D1's range, ``n1 + z`` in the fitted tail; copula only, else empty).
+    unit_scores: (U,) sorted copula joint scores of the D2 units (``copula_joint_scores``: D1's interpolated CDF
+        in counts, 0..n1 inside D1's range, ``n1 + z`` in the fitted tail; copula only, else empty).
     n_units: U, the units whose scores set the rank.
     tail_max, tail_beta: (T, 2) per cell the largest D1 value and the scale of the tail above it (copula only).
     """
@@ -223,7 +223,8 @@ def calibrate(
     n1 + n2 < 2/alpha - 1 for paper), or, for copula, when the level lies beyond the largest D1 value of a cell
     without a tail (its top D1 values tie, e.g. all zero). Beyond a cell's largest D1 value the copula reads the
     exponential tail fitted to its top D1 values (``replay.calibration.ranks.tail_fit``), so a level there has a
-    finite radius ``x_max + beta z*``.
+    finite radius ``x_max + beta z*``. Inside D1's range the CDF is interpolated between consecutive D1 values
+    (``replay.calibration.ranks.interp_cdf``), so the radius of a level is its inverse, not a D1 value.
 
     Args:
         err_d1: (n1, K, T, 2) signed errors pred - gt of D1 in Frenet metres; NaN for absent modes.
@@ -242,16 +243,16 @@ def calibrate(
         CalibrationError: On bad shapes, alpha outside (0, 1), or non-finite errors in a valid mode.
 
     Examples:
-        The hand-checkable example of DESIGN.md (one mode, T=1):
+        The hand-checkable example of DESIGN.md (one mode, T=1; the scores are 2.5, 4.5, 8.5, 9.25):
 
         >>> d1 = np.array([[i, 10.0 * i] for i in range(1, 10)])[:, None, None, :]
         >>> d2 = np.array([[2.5, 15], [4.5, 45], [8.5, 25], [1.5, 95]])[:, None, None, :]
         >>> m1, m2 = np.ones((9, 1), bool), np.ones((4, 1), bool)
         >>> iv = calibrate(d1, m1, d2, m2, 0.6, Method.COPULA)
-        >>> float(iv.q_s_m[0]), float(iv.q_d_m[0]), iv.status.value
-        (5.0, 50.0, 'ok')
+        >>> float(iv.q_s_m[0]), float(iv.q_d_m[0]), iv.status.value  # DESIGN.md's step CDF: (5, 50)
+        (4.5, 45.0, 'ok')
         >>> iv = calibrate(d1, m1, d2, m2, 0.2, Method.COPULA)  # the rank-4 score 9 + 5/20 is in the d tail
-        >>> float(iv.q_s_m[0]), float(iv.q_d_m[0])
+        >>> round(float(iv.q_s_m[0]), 12), round(float(iv.q_d_m[0]), 12)
         (9.5, 95.0)
         >>> calibrate(d1, m1, d2, m2, 0.1, Method.COPULA).q_s_m.tolist()  # rank 5 of 4 units
         [inf]

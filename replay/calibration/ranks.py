@@ -1,8 +1,7 @@
-"""Exact conformal ranks (marginal and PAC) and empirical-CDF counts.
+"""Exact conformal ranks (marginal and PAC), empirical-CDF counts, and the copula's interpolated CDF.
 
-Everything is computed with exact integer ranks: sorted D1 columns and stable sorts, no interpolation, and
-conformal ranks ``ceil((1 - alpha)(n + 1))`` evaluated in rational arithmetic, so ``alpha = 0.1`` and
-``n = 9`` give rank 9 and not 10 through float round-off.
+The conformal ranks are exact integers: ``ceil((1 - alpha)(n + 1))`` evaluated in rational arithmetic, so
+``alpha = 0.1`` and ``n = 9`` give rank 9 and not 10 through float round-off.
 
 The marginal rank ``ceil((1 - alpha)(n + 1))`` among n exchangeable scores gives coverage >= 1 - alpha on
 average over the calibration draw. The PAC (training-conditional) rank is the smallest k with
@@ -11,11 +10,14 @@ Beta(k, n + 1 - k), and P(Beta(k, n + 1 - k) < 1 - alpha) = P(Bin(n, 1 - alpha) 
 >= 1 - delta over the calibration draw the coverage is >= 1 - alpha (Vovk 2012, "Conditional validity of
 inductive conformal predictors"; Park et al., ICLR 2020). With ties the coverage is only larger.
 
-The copula score of a D2 instance reads D1's empirical CDF per (step, direction) cell, in counts 0..n1, and beyond
-the cell's largest D1 value an exponential tail fitted to the cell's top D1 values (:func:`tail_fit`), so that a D2
-error above every D1 value still gets a finite, strictly increasing score (:func:`copula_joint_scores`). The score
-function is fixed by D1 alone, so the split-conformal guarantee over the D2 units holds whatever the tail model;
-only the width of bands whose level falls in the tail depends on it (``docs/method.md``).
+The copula score of a D2 instance reads, per (step, direction) cell, D1's empirical CDF in counts (0..n1)
+interpolated linearly between consecutive D1 values and from (0, 0) up to the smallest (:func:`interp_cdf`), and
+beyond the cell's largest D1 value an exponential tail fitted to the cell's top D1 values (:func:`tail_fit`): a
+continuous, strictly increasing score, so the joint scores of different units do not tie (a step CDF puts many of
+them on the same count, and a rank on ties over-covers) and a D2 error above every D1 value still gets a finite
+score (:func:`copula_joint_scores`). Its inverse gives the radii (:func:`copula_radii`). The score function is
+fixed by D1 alone, so the split-conformal guarantee over the D2 units holds whatever the interpolation or the tail
+model; only the widths depend on them (``docs/method.md``).
 """
 
 from __future__ import annotations
@@ -408,36 +410,3 @@ def copula_joint_scores(
         m2 = np.asarray(m2, dtype=bool)
         out[sl] = np.where(m2, cell.max(axis=2), np.inf).min(axis=1)  # an absent mode is never the min
     return out
-
-
-def _min_max_counts(sorted_ref_t: NDArrayFloat, e: NDArrayFloat, mask: NDArrayBool) -> NDArrayInt:
-    """``min over valid k of max over c of count_c(e[i, k, c])`` per instance, with ``count_c(x)`` the number of
-    reference values of column c that are <= x (as ``_count_leq_sorted`` counts them), found without counting.
-
-    The score is at most m exactly when some valid mode has every error below the column's (m + 1)-th smallest
-    reference value (for m < n; every score is at most n): a predicate monotone in m, so a binary search over
-    m = 0..n per instance, all instances at once, finds it in ceil(log2(n + 1)) comparisons of the errors with one
-    threshold per column, instead of a search of every (mode, column) error in its column. Integer results,
-    equal to the counts' min-max.
-
-    Args:
-        sorted_ref_t: (C, n) reference values, each row sorted ascending (and free of NaN).
-        e: (M, K, C) queries (NaN counts as n: above every reference value).
-        mask: (M, K) True where the mode exists (at least one per instance).
-
-    Returns:
-        (M,) int64 scores in 0..n.
-    """
-    n_cols, n = sorted_ref_t.shape
-    lo = np.zeros(e.shape[0], dtype=np.int64)
-    hi = np.full(e.shape[0], n, dtype=np.int64)
-    cols = np.arange(n_cols)
-    while True:
-        open_ = np.flatnonzero(lo < hi)
-        if open_.size == 0:
-            return lo
-        mid = (lo[open_] + hi[open_]) // 2  # < n
-        thr = sorted_ref_t[cols[None, :], mid[:, None]]  # (M', C) the (mid + 1)-th smallest of each column
-        ok = ((e[open_] < thr[:, None, :]).all(axis=2) & mask[open_]).any(axis=1)
-        hi[open_] = np.where(ok, mid, hi[open_])
-        lo[open_] = np.where(ok, lo[open_], mid + 1)
