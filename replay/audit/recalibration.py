@@ -25,7 +25,9 @@ from fractions import Fraction
 import numpy as np
 
 from replay.calibration import Coverage, Guarantee, best_mode_abs_err
-from replay.calibration.ranks import _count_leq, _float_bisect, _segment_cdf, pac_rank, tail_excess, tail_fit, tie_ends
+from replay.calibration.ranks import (
+    _bracket_cdf, _count_leq, _float_bisect, _segment_cdf, pac_rank, tail_excess, tail_fit, tie_ends,
+)
 from replay.calibration.units import unit_index, unit_scores
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -198,9 +200,7 @@ def weighted_copula_radii(
         total1 = cum[:, -1, 0].astype(np.int64)
         x_max, beta = tail_fit(prep.sorted_d1, w_sorted)  # (rb, C) each
         tabs = _present_tables(w_sorted > 0, cum, prep.sorted_d1, ends)
-        r_idx = np.arange(rb)[:, None, None, None]
-        cell = _weighted_cdf(tabs, prep.abs_d2[None], prep.counts_d2[None], r_idx, cells, total1[:, None, None, None],
-                             x_max[:, None, None], beta[:, None, None])  # (rb, n2, K, C)
+        cell = _weighted_cdf(tabs, cum, prep.abs_d2, prep.counts_d2, total1, x_max, beta)  # (rb, n2, K, C)
         per_mode = np.where(prep.mask_d2[None], cell.max(axis=3), np.inf)
         del cell
         score = per_mode.min(axis=2)  # (rb, n2)
@@ -217,14 +217,10 @@ def weighted_copula_radii(
             m = s_sorted[np.arange(rb), pos]
             ok &= np.isfinite(m)
             m = np.where(ok, m, 0.0)
-            lo, hi = _weighted_bracket(tabs, cum, starts, prep.sorted_d1, m, total1, x_max, beta)
-            r2 = np.arange(rb)[:, None]
-
-            def g(e: NDArrayFloat) -> NDArrayFloat:
-                counts = np.stack([np.searchsorted(prep.sorted_d1[:, j], e[:, j], side="right") for j in range(c)], axis=1)
-                return _weighted_cdf(tabs, e, counts, r2, cells, total1[:, None], x_max, beta)
-
-            q = _float_bisect(g, np.where(ok[:, None], lo, 0.0), np.where(ok[:, None], hi, 0.0), m[:, None])
+            lo, hi, c_a, n_b = _weighted_bracket(tabs, cum, starts, prep.sorted_d1, m, total1, x_max, beta)
+            lo, hi = np.where(ok[:, None], lo, 0.0), np.where(ok[:, None], hi, 0.0)
+            g = _bracket_cdf(lo, hi, c_a, n_b, total1[:, None], x_max, beta)
+            q = _float_bisect(g, lo, hi, m[:, None])
             out[sl, a_i] = np.where(ok[:, None], q, np.inf).reshape(rb, t, 2)
     return out
 
@@ -238,43 +234,49 @@ def _present_tables(present: NDArrayBool, cum: np.ndarray, x: NDArrayFloat, ends
         x: (n1, C) the sorted values; ends: (n1, C) their unweighted tie ends (``tie_ends``).
 
     Returns:
-        ``(prev, nxt, cum, x, ends)``: ``prev`` (rb, n1 + 1, C) the largest present position < p (-1: none),
-        ``nxt`` (rb, n1 + 1, C) the smallest present position >= p (n1: none), and the inputs.
+        ``(prev, v_a, v_b, n_b, ends)``, the first four (rb, n1 + 1, C) for a query whose unweighted count is p:
+        ``prev`` the largest present position < p (-1: none); ``v_a`` its value (0 when none), the lower knot;
+        ``v_b`` the smallest present value at a position >= p, the upper knot, and ``n_b`` the weight <= it (both
+        those of the largest value when none is present there: the query is then in the tail).
     """
     rb, n1, c = present.shape
     pos = np.arange(n1)[None, :, None]
+    cells = np.arange(c)[None, None, :]
     prev = np.full((rb, n1 + 1, c), -1, np.int64)
     prev[:, 1:] = np.maximum.accumulate(np.where(present, pos, -1), axis=1)
-    nxt = np.full((rb, n1 + 1, c), n1, np.int64)
-    nxt[:, :-1] = np.minimum.accumulate(np.where(present, pos, n1)[:, ::-1], axis=1)[:, ::-1]
-    return prev, nxt, cum, x, ends
+    nxt = np.full((rb, n1 + 1, c), n1 - 1, np.int64)
+    nxt[:, :-1] = np.minimum.accumulate(np.where(present, pos, n1 - 1)[:, ::-1], axis=1)[:, ::-1]
+    v_a = np.where(prev >= 0, x[np.maximum(prev, 0), cells], 0.0)
+    v_b = x[nxt, cells]
+    n_b = np.take_along_axis(cum, ends[nxt, cells], axis=1).astype(np.float64)  # exact
+    return prev, v_a, v_b, n_b, ends
 
 
-def _weighted_cdf(tabs: tuple[np.ndarray, ...], e: NDArrayFloat, counts: NDArrayInt, r_idx: NDArrayInt,
-                  cells: NDArrayInt, total1: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat) -> NDArrayFloat:
-    """The multiset's interpolated CDF at ``e`` (``counts``: the unweighted count <= e per cell), broadcast over
-    ``r_idx`` (resamples); the same float expression as ``replay.calibration.ranks.interp_cdf``, so unit weights
-    give its scores to the bit."""
-    prev, nxt, cum, x, ends = tabs
-    n1 = x.shape[0]
-    c_w = cum[r_idx, counts, cells]  # weight <= e
-    lower = prev[r_idx, counts, cells]  # the largest value present <= e
-    upper = nxt[r_idx, counts, cells]  # the smallest value present > e
-    inner = upper < n1
-    up = np.minimum(upper, n1 - 1)
-    v_b = x[up, cells]
-    n_b = cum[r_idx, ends[up, cells], cells]  # weight <= v_b
-    v_a = np.where(lower >= 0, x[np.maximum(lower, 0), cells], 0.0)
-    g = _segment_cdf(e, c_w, v_a, v_b, n_b)
-    return np.where(inner, g, total1 + tail_excess(e, x_max, beta))
+def _weighted_cdf(tabs: tuple[np.ndarray, ...], cum: np.ndarray, e: NDArrayFloat, counts: NDArrayInt,
+                  total1: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat) -> NDArrayFloat:
+    """The multiset's interpolated CDF at the D2 errors ``e`` (m, K, C) (``counts``: the unweighted count <= e per
+    cell; ``cum`` as in :func:`_present_tables`), for every resample: (rb, m, K, C); the same float expression as ``replay.calibration.ranks.interp_cdf``
+    on the same knots, so unit weights give its scores to the bit."""
+    _, v_a, v_b, n_b, _ = tabs
+    rb, n_pos, c = v_a.shape
+    flat = (counts * c + np.arange(c))[None] + (np.arange(rb) * (n_pos * c))[:, None, None, None]
+    c_w = cum.reshape(-1).take(flat)  # weight <= e
+    in_tail = np.nonzero(c_w >= total1[:, None, None, None])  # no present value above e: the fitted tail
+    c_w = c_w.astype(np.float64)  # exact: the same floats in _segment_cdf
+    g = _segment_cdf(e[None], c_w, v_a.reshape(-1).take(flat), v_b.reshape(-1).take(flat), n_b.reshape(-1).take(flat))
+    if in_tail[0].size:
+        r, cc = in_tail[0], in_tail[3]
+        g[in_tail] = total1[r] + tail_excess(e[in_tail[1:]], x_max[r, cc], beta[r, cc])
+    return g
 
 
 def _weighted_bracket(tabs: tuple[np.ndarray, ...], cum: np.ndarray, starts: NDArrayInt, x: NDArrayFloat,
                       m: NDArrayFloat, total1: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat
-                      ) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """Per resample and cell, the knots of the segment holding the level ``m`` (rb,), or in the tail ``x_max`` and
-    one tail scale beyond the analytic inverse, as ``replay.calibration.ranks._radius_bracket`` brackets it."""
-    prev = tabs[0]
+                      ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt, NDArrayInt]:
+    """Per resample and cell, the knots (v_a, c_a), (v_b, n_b) of the segment holding the level ``m`` (rb,), or in
+    the tail ``x_max`` (``c_a = W1``) and one tail scale beyond the analytic inverse, as
+    ``replay.calibration.ranks._radius_bracket`` brackets it."""
+    prev, ends = tabs[0], tabs[4]
     rb, _, c = cum.shape
     cells = np.arange(c)[None, :]
     r2 = np.arange(rb)[:, None]
@@ -285,7 +287,11 @@ def _weighted_bracket(tabs: tuple[np.ndarray, ...], cum: np.ndarray, starts: NDA
     in_tail = (m >= total1)[:, None]
     with np.errstate(invalid="ignore", over="ignore"):
         hi_tail = np.where(beta > 0, x_max + beta * (m - total1 + 1.0)[:, None], x_max)
-    return np.where(in_tail, x_max, v_a), np.where(in_tail, hi_tail, v_b)
+    c_a = cum[r2, starts[j, cells], cells].astype(np.int64)  # the weight below v_b's tie group: G on [v_a, v_b)
+    n_b = cum[r2, ends[j, cells], cells].astype(np.int64)  # the weight <= v_b
+    w1 = np.broadcast_to(total1[:, None], c_a.shape)
+    return (np.where(in_tail, x_max, v_a), np.where(in_tail, hi_tail, v_b), np.where(in_tail, w1, c_a),
+            np.where(in_tail, w1, n_b))
 
 
 def critical_time_from_radii(q_sd_m: NDArrayFloat, c: float, r: float, step_s: float) -> NDArrayFloat:

@@ -335,31 +335,42 @@ def copula_radii(
         x_max, beta = (np.asarray(a, dtype=np.float64).reshape(n_steps * 2) for a in tail)
     ref_t = np.ascontiguousarray(ref.T)
     ends = tie_ends(ref_t)
-    lo, hi = _radius_bracket(ref_t, ends, float(level), x_max, beta)
-    q = _float_bisect(lambda e: interp_cdf(ref_t, ends, e[None], x_max, beta)[0], lo, hi, float(level))
+    lo, hi, c_a, n_b = _radius_bracket(ref_t, ends, float(level), x_max, beta)
+    q = _float_bisect(_bracket_cdf(lo, hi, c_a, n_b, n1, x_max, beta), lo, hi, float(level))
     return q.reshape(n_steps, 2)
+
+
+def _bracket_cdf(v_a: NDArrayFloat, v_b: NDArrayFloat, c_a: NDArrayInt, n_b: NDArrayInt, n: NDArrayInt | int,
+                 x_max: NDArrayFloat, beta: NDArrayFloat):
+    """``G`` restricted to each cell's bracket from :func:`_radius_bracket`: inside D1's range the one segment
+    from (v_a, c_a) to (v_b, n_b), where ``interp_cdf`` evaluates the same expression on the same knots (so the
+    same floats, without a search), and in the tail (``c_a == n``) ``n + z``."""
+    def g(e: NDArrayFloat) -> NDArrayFloat:
+        return np.where(c_a >= n, n + tail_excess(e, x_max, beta), _segment_cdf(e, c_a, v_a, v_b, n_b))
+    return g
 
 
 def _radius_bracket(
     sorted_ref_t: NDArrayFloat, ends: NDArrayInt, level: float, x_max: NDArrayFloat, beta: NDArrayFloat
-) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """Per cell, ``lo <= hi`` with ``G(lo) <= level < G(hi)`` (or ``lo == hi``, the radius itself): the knots of
-    the segment holding the level, or in the tail ``x_max`` and one tail scale beyond the analytic inverse."""
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt, NDArrayInt]:
+    """Per cell, ``lo <= hi`` with ``G(lo) <= level < G(hi)`` (or ``lo == hi``, the radius itself), and the counts
+    ``c_a = G(lo)`` and ``n_b = G(hi)``: the knots of the segment holding the level, or in the tail ``x_max``
+    (``c_a = n``) and one tail scale beyond the analytic inverse."""
     n_cols, n = sorted_ref_t.shape
     cols = np.arange(n_cols)
     if not math.isfinite(level):
         inf = np.full(n_cols, np.inf)
-        return inf, inf
+        return inf, inf, np.full(n_cols, n), np.full(n_cols, n)
     if level >= n:
         # beyond x_max: bisect up to one tail scale past the analytic inverse; without a tail G jumps from n to
         # +inf at x_max, so x_max itself
         with np.errstate(invalid="ignore", over="ignore"):
             hi = np.where(beta > 0, x_max + beta * (level - n + 1.0), x_max)
-        return x_max, hi
+        return x_max, hi, np.full(n_cols, n), np.full(n_cols, n)
     p = (ends <= level).sum(axis=1)  # the first position whose count exceeds the level: the upper knot (< n)
     v_b = sorted_ref_t[cols, p]
     v_a = np.where(p > 0, sorted_ref_t[cols, np.maximum(p - 1, 0)], np.minimum(0.0, v_b))
-    return v_a, v_b
+    return v_a, v_b, p, ends[cols, p]  # the lower knot ends its tie group: its count is p
 
 
 def copula_joint_scores(
