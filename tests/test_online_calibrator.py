@@ -186,9 +186,9 @@ def test_compiled_joint_scores_equal_the_numpy_reference() -> None:
     basis = CopulaBasis.fit(err, mask, np.arange(0, 300, 2), np.arange(1, 300, 2))
     rows = np.arange(300, 600)
     err[rows[:10]], mask[rows[:10]] = err[np.arange(10) * 2], mask[np.arange(10) * 2]  # exact ties with D1 values
-    for side in ("right", "left"):
-        np.testing.assert_array_equal(_joint_scores(basis, err, mask, rows, side),
-                                      _joint_scores(basis, err, mask, rows, side, compiled_ok=False))
+    got = _joint_scores(basis, err, mask, rows)
+    np.testing.assert_array_equal(got, _joint_scores(basis, err, mask, rows, compiled_ok=False))
+    assert np.unique(got[10:]).size == 290  # the interpolated score: no ties but the copies of D1 instances
 
 
 def test_probes_record_the_level_in_force_and_change_nothing() -> None:

@@ -303,7 +303,7 @@ def _float_bisect(g, lo: NDArrayFloat, hi: NDArrayFloat, level: NDArrayFloat) ->
 
 
 def copula_radii(
-    sorted_d1: NDArrayFloat, level: float, tail: tuple[NDArrayFloat, NDArrayFloat] | None = None
+    sorted_d1: NDArrayFloat, level: float | NDArrayFloat, tail: tuple[NDArrayFloat, NDArrayFloat] | None = None
 ) -> NDArrayFloat:
     """The per-cell radii of a copula level: ``q_tc = max{e : G_tc(e) <= level}`` for the :func:`interp_cdf` score.
 
@@ -311,21 +311,21 @@ def copula_radii(
     to (v_b, n_b) holding the level, ``v_a + (level - c) / (n_b - c) (v_b - v_a)``; in the tail
     ``x_max + beta (level - n1)``. It is then refined to the largest float whose computed score is <= the level
     (a bisection over floats), so that the coverage event is the score's to the last bit: an instance whose joint
-    score is <= the level has one mode with ``|e_tc| <= q_tc`` in every cell. +inf for an infinite level, or for
-    a level above n1 in a cell without a tail (``beta`` 0).
+    score is <= the level has one mode with ``|e_tc| <= q_tc`` in every cell. +inf for an infinite level; a level
+    above n1 in a cell without a tail (``beta`` 0) gives that cell's ``x_max`` (G jumps from n1 to +inf there).
 
     Args:
         sorted_d1: (n1, T, 2) sorted D1 best-mode |err| (n1 >= 1).
-        level: the rank-k unit score.
+        level: the rank-k unit score, or an (m,) array of levels (all at once).
         tail: ``(x_max, beta)``, each (T, 2), from :func:`tail_fit`; None: computed here.
 
     Returns:
-        (T, 2) radii.
+        (T, 2) radii, or (m, T, 2) for an array of levels.
 
     Examples:
         >>> d1 = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0], [5.0, 1.0]])[:, None, :]  # s tail: beta 2; d: none
-        >>> copula_radii(d1, 3.5).tolist(), copula_radii(d1, 4.0).tolist(), copula_radii(d1, 4.5).tolist()
-        ([[4.0, 0.875]], [[5.000000000000001, 1.0]], [[6.000000000000001, 1.0]])
+        >>> copula_radii(d1, 3.5).tolist(), copula_radii(d1, np.array([4.0, 4.5])).tolist()
+        ([[4.0, 0.875]], [[[5.000000000000001, 1.0]], [[6.000000000000001, 1.0]]])
     """
     n1, n_steps, _ = sorted_d1.shape
     ref = np.asarray(sorted_d1, dtype=np.float64).reshape(n1, n_steps * 2)
@@ -335,9 +335,11 @@ def copula_radii(
         x_max, beta = (np.asarray(a, dtype=np.float64).reshape(n_steps * 2) for a in tail)
     ref_t = np.ascontiguousarray(ref.T)
     ends = tie_ends(ref_t)
-    lo, hi, c_a, n_b = _radius_bracket(ref_t, ends, float(level), x_max, beta)
-    q = _float_bisect(_bracket_cdf(lo, hi, c_a, n_b, n1, x_max, beta), lo, hi, float(level))
-    return q.reshape(n_steps, 2)
+    levels = np.atleast_1d(np.asarray(level, dtype=np.float64))
+    lo, hi, c_a, n_b = _radius_bracket(ref_t, ends, levels, x_max, beta)
+    q = _float_bisect(_bracket_cdf(lo, hi, c_a, n_b, n1, x_max, beta), lo, hi, levels[:, None])
+    q = q.reshape(levels.size, n_steps, 2)
+    return q[0] if np.ndim(level) == 0 else q
 
 
 def _bracket_cdf(v_a: NDArrayFloat, v_b: NDArrayFloat, c_a: NDArrayInt, n_b: NDArrayInt, n: NDArrayInt | int,
@@ -351,26 +353,29 @@ def _bracket_cdf(v_a: NDArrayFloat, v_b: NDArrayFloat, c_a: NDArrayInt, n_b: NDA
 
 
 def _radius_bracket(
-    sorted_ref_t: NDArrayFloat, ends: NDArrayInt, level: float, x_max: NDArrayFloat, beta: NDArrayFloat
+    sorted_ref_t: NDArrayFloat, ends: NDArrayInt, levels: NDArrayFloat, x_max: NDArrayFloat, beta: NDArrayFloat
 ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt, NDArrayInt]:
-    """Per cell, ``lo <= hi`` with ``G(lo) <= level < G(hi)`` (or ``lo == hi``, the radius itself), and the counts
-    ``c_a = G(lo)`` and ``n_b = G(hi)``: the knots of the segment holding the level, or in the tail ``x_max``
-    (``c_a = n``) and one tail scale beyond the analytic inverse."""
+    """Per level (m,) and cell, ``lo <= hi`` with ``G(lo) <= level < G(hi)`` (or ``lo == hi``, the radius itself),
+    and the counts ``c_a = G(lo)`` and ``n_b = G(hi)``: the knots of the segment holding the level, or in the tail
+    ``x_max`` (``c_a = n``) and one tail scale beyond the analytic inverse (without a tail G jumps from n to +inf
+    at ``x_max``: ``x_max`` itself). Each (m, C)."""
     n_cols, n = sorted_ref_t.shape
-    cols = np.arange(n_cols)
-    if not math.isfinite(level):
-        inf = np.full(n_cols, np.inf)
-        return inf, inf, np.full(n_cols, n), np.full(n_cols, n)
-    if level >= n:
-        # beyond x_max: bisect up to one tail scale past the analytic inverse; without a tail G jumps from n to
-        # +inf at x_max, so x_max itself
-        with np.errstate(invalid="ignore", over="ignore"):
-            hi = np.where(beta > 0, x_max + beta * (level - n + 1.0), x_max)
-        return x_max, hi, np.full(n_cols, n), np.full(n_cols, n)
-    p = (ends <= level).sum(axis=1)  # the first position whose count exceeds the level: the upper knot (< n)
+    cols = np.arange(n_cols)[None, :]
+    lv = levels[:, None]
+    p = np.empty((levels.size, n_cols), dtype=np.int64)  # the first position whose count exceeds the level
+    for col in range(n_cols):
+        p[:, col] = np.searchsorted(ends[col], levels, side="right")
+    p = np.minimum(p, n - 1)
     v_b = sorted_ref_t[cols, p]
     v_a = np.where(p > 0, sorted_ref_t[cols, np.maximum(p - 1, 0)], np.minimum(0.0, v_b))
-    return v_a, v_b, p, ends[cols, p]  # the lower knot ends its tie group: its count is p
+    n_b = ends[cols, p]  # the lower knot ends its tie group: its count is p
+    tail = lv >= n
+    with np.errstate(invalid="ignore", over="ignore"):
+        hi_tail = np.where(beta > 0, x_max + beta * (lv - n + 1.0), x_max)
+    lo, hi = np.where(tail, x_max, v_a), np.where(tail, hi_tail, v_b)
+    finite = np.isfinite(lv)
+    lo, hi = np.where(finite, lo, np.inf), np.where(finite, hi, np.inf)
+    return lo, hi, np.where(tail, n, p), np.where(tail, n, n_b)
 
 
 def copula_joint_scores(

@@ -33,11 +33,12 @@ def _covered(level, jstar, n2, score):  # noqa: ANN001, ANN202
 
 
 @_jit
-def _joint_scores(ref_t, x_max, beta, e, mask, right, out):  # noqa: ANN001
+def _joint_scores(ref_t, ends, x_max, beta, e, mask, out):  # noqa: ANN001
     """``basis._joint_scores`` of a block: per instance ``min`` over its modes of the ``max`` over cells of the
-    cell score (count of D1 values ``<= e`` (right) or ``< e``, or ``n1 + (e - x_max) / beta`` beyond the largest),
-    the same float64 arithmetic. A mode stops as soon as its running maximum reaches the best mode's: it cannot
-    be the minimum (the result is the one of the full evaluation)."""
+    cell score (``replay.calibration.ranks.interp_cdf``: D1's CDF in counts interpolated between consecutive D1
+    values and from (0, 0), or ``n1 + (e - x_max) / beta`` beyond the largest), the same float64 arithmetic. A mode
+    stops as soon as its running maximum reaches the best mode's: it cannot be the minimum (the result is the one
+    of the full evaluation)."""
     n = e.shape[0]
     n_modes = e.shape[1]
     n_cells = e.shape[2]
@@ -53,7 +54,13 @@ def _joint_scores(ref_t, x_max, beta, e, mask, right, out):  # noqa: ANN001
                 if v > x_max[c]:
                     s = n1 + (v - x_max[c]) / beta[c] if beta[c] > 0 else math.inf
                 else:
-                    s = float(min(_search(ref_t[c], 0, n1, v, right), n1))
+                    j = _search(ref_t[c], 0, n1, v, True)  # count <= v: x_(j) <= v < x_(j+1)
+                    if j >= n1:
+                        s = float(n1)
+                    else:
+                        v_a = ref_t[c, j - 1] if j > 0 else 0.0
+                        n_b = ends[c, j]
+                        s = j + (n_b - j) * ((v - v_a) / (ref_t[c, j] - v_a))
                 if s > worst:
                     worst = s
                 if worst >= best:
@@ -63,14 +70,15 @@ def _joint_scores(ref_t, x_max, beta, e, mask, right, out):  # noqa: ANN001
         out[i] = best
 
 
-def joint_scores_compiled(ref_t: NDArrayFloat, x_max: NDArrayFloat, beta: NDArrayFloat, e: NDArrayFloat,
-                          mask: NDArrayBool, side: str) -> NDArrayFloat | None:
-    """The compiled joint scores of a block (``e`` (n, K, C) absolute errors), or None when the kernels are off."""
+def joint_scores_compiled(ref_t: NDArrayFloat, ends: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat,
+                          e: NDArrayFloat, mask: NDArrayBool) -> NDArrayFloat | None:
+    """The compiled joint scores of a block (``e`` (n, K, C) absolute errors; ``ends`` the ``tie_ends`` of
+    ``ref_t``), or None when the kernels are off."""
     if not enabled():
         return None
     out = np.empty(e.shape[0])
-    _joint_scores(np.ascontiguousarray(ref_t), np.ascontiguousarray(x_max), np.ascontiguousarray(beta),
-                  np.ascontiguousarray(e), np.ascontiguousarray(mask), side == "right", out)
+    _joint_scores(np.ascontiguousarray(ref_t), np.ascontiguousarray(ends), np.ascontiguousarray(x_max),
+                  np.ascontiguousarray(beta), np.ascontiguousarray(e), np.ascontiguousarray(mask), out)
     return out
 
 

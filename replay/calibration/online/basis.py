@@ -8,13 +8,13 @@ instance is covered at ``l`` exactly when that region holds its observed future:
 offline method's (one mode inside its boxes at every step, in both directions).
 
 :class:`CopulaBasis` is the offline copula calibration refitted on a set of matured instances: their agents
-are split in two halves (seeded), D1 gives the per-step empirical CDFs of the best mode's |err| (counts, with the
-offline copula's exponential tail beyond each cell's largest value, :func:`tail_fit`) and D2 the joint scores
-``min_k max_tc G_tc(e_ktc)``. At level ``l`` the radius is the offline one at ``alpha = 1 - l``: the rank
-``k = ceil(l (n2 + 1))`` D2 score ``c`` (``k < 1``: the empty region; ``k > n2``: infinite), then the
-``(c + 1)``-th smallest D1 value, or ``x_max + beta (c - n1)`` in the tail. An instance is covered at ``l``
-exactly when ``k >= j*``, the smallest rank whose D2 score is at least the instance's own score taken with
-strict counts: ``j*`` is all the rules need.
+are split in two halves (seeded), D1 gives the per-step empirical CDFs of the best mode's |err| (counts
+interpolated between consecutive D1 values, with the offline copula's exponential tail beyond each cell's largest
+value, :func:`tail_fit`) and D2 the joint scores ``min_k max_tc G_tc(e_ktc)``. At level ``l`` the radius is the
+offline one at ``alpha = 1 - l``: the rank ``k = ceil(l (n2 + 1))`` D2 score ``c`` (``k < 1``: the empty region;
+``k > n2``: infinite), then ``max{e : G(e) <= c}`` per cell (``replay.calibration.ranks.copula_radii``). An
+instance is covered at ``l`` exactly when ``k >= j*``, the smallest rank whose D2 score is at least the
+instance's own score: ``j*`` is all the rules need.
 
 :class:`KnotBasis` starts the calibrator from a saved calibration (``--calibration FILE``), which holds each
 class's radii at the calibrated alphas but not its D1: per cell, ``F_tc`` is the piecewise-linear function
@@ -36,6 +36,8 @@ import numpy as np
 from replay.calibration.scores import _instance_scores, _row_blocks
 from replay.calibration.intervals import Method
 from replay.calibration.online._kernels import joint_scores_compiled
+from replay.calibration.ranks import copula_joint_scores, copula_radii, tie_ends
+from replay.jit import enabled as jit_enabled
 from replay.calibration.online.config import RANK_TOLERANCE
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -73,36 +75,24 @@ def tail_fit(sorted_d1: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
     return x[-1], (x[n1 - k:] - thr).mean(axis=0)
 
 
-def _cell_scores(ref_t: NDArrayFloat, e: NDArrayFloat, x_max: NDArrayFloat, beta: NDArrayFloat, side: str) -> NDArrayFloat:
-    """(M, C) per cell the count of D1 values ``<= e`` (side right) or ``< e`` (left), and ``n1 + (e - x_max) /
-    beta`` beyond the largest D1 value (+inf there without a tail)."""
-    n1 = ref_t.shape[1]
-    counts = np.empty(e.shape, dtype=np.float64)
-    for c in range(e.shape[1]):
-        counts[:, c] = np.searchsorted(ref_t[c], e[:, c], side=side)
-    beyond = e > x_max
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.where(beta > 0, (e - x_max) / beta, np.inf)
-    return np.where(beyond, n1 + np.where(beyond, z, 0.0), np.minimum(counts, n1))
-
-
-def _joint_scores(basis: CopulaBasis, err: np.ndarray, mask: NDArrayBool, rows: NDArrayInt, side: str,
+def _joint_scores(basis: CopulaBasis, err: np.ndarray, mask: NDArrayBool, rows: NDArrayInt,
                   compiled_ok: bool = True) -> NDArrayFloat:
-    """``min_k max_tc`` of the cell scores of the instances ``rows`` (see ``_cell_scores``): the compiled kernel
-    (``_kernels._joint_scores``) when the kernels are on, else this numpy reference; the same numbers."""
+    """``min_k max_tc`` of the offline copula's cell scores of the instances ``rows``
+    (``replay.calibration.ranks.interp_cdf``: D1's interpolated CDF in counts, the fitted tail beyond): the
+    compiled kernel (``_kernels._joint_scores``) when the kernels are on, else the offline numpy code
+    (``ranks.copula_joint_scores``); the same numbers."""
     n1, n_steps, _ = basis.sorted_d1.shape
+    tail = (basis.tail_max, basis.tail_beta)
+    if not (compiled_ok and jit_enabled()):
+        return copula_joint_scores(basis.sorted_d1, err, mask, np.asarray(rows, np.int64), tail)
     ref_t = np.ascontiguousarray(basis.sorted_d1.reshape(n1, n_steps * 2).T)
+    ends = tie_ends(ref_t)
     x_max, beta = basis.tail_max.reshape(-1), basis.tail_beta.reshape(-1)
     out = np.empty(rows.size, dtype=np.float64)
     n_modes = mask.shape[1]
     for sl in _row_blocks(rows.size, n_modes * n_steps * 2, _BLOCK_ELEMENTS):
         e = np.abs(np.asarray(err[rows[sl]], dtype=np.float64)).reshape(-1, n_modes, n_steps * 2)
-        compiled = joint_scores_compiled(ref_t, x_max, beta, e, mask[rows[sl]], side) if compiled_ok else None
-        if compiled is not None:
-            out[sl] = compiled
-            continue
-        score = _cell_scores(ref_t, e.reshape(-1, n_steps * 2), x_max, beta, side).reshape(-1, n_modes, n_steps * 2)
-        out[sl] = np.where(mask[rows[sl]], score.max(axis=2), np.inf).min(axis=1)
+        out[sl] = joint_scores_compiled(ref_t, ends, x_max, beta, e, mask[rows[sl]])
     return out
 
 
@@ -110,11 +100,11 @@ def _joint_scores(basis: CopulaBasis, err: np.ndarray, mask: NDArrayBool, rows: 
 class CopulaBasis:
     """The copula calibration of a set of matured instances, as a map between levels and radii.
 
-    The joint score is the offline copula's (``replay.calibration``): per cell the count of D1 values at or
-    below the error, and beyond the cell's largest D1 value ``n1 + (e - x_max) / beta`` on the fitted tail
-    (:func:`tail_fit`); ``min`` over modes of the ``max`` over cells. A level's radii are the offline copula
-    calibration's at ``alpha = 1 - level``: with ``c`` the rank-k D2 score, ``q = `` the ``(c + 1)``-th smallest
-    D1 value when ``c < n1``, else ``x_max + beta (c - n1)``.
+    The joint score is the offline copula's (``replay.calibration``): per cell D1's CDF in counts interpolated
+    between consecutive D1 values (``replay.calibration.ranks.interp_cdf``), and beyond the cell's largest D1
+    value ``n1 + (e - x_max) / beta`` on the fitted tail (:func:`tail_fit`); ``min`` over modes of the ``max``
+    over cells. A level's radii are the offline copula calibration's at ``alpha = 1 - level``: with ``c`` the
+    rank-k D2 score, ``q = max{e : G(e) <= c}`` per cell (``replay.calibration.ranks.copula_radii``).
 
     Beyond the last rank (``k > n2``, levels in ``(n2 / (n2 + 1), 1)``, which the offline calibration calls
     infinite) the joint scores get the same kind of tail: ``c = s_max + beta2 log(1 / ((1 - l)(n2 + 1)))``, an
@@ -158,7 +148,7 @@ class CopulaBasis:
         d1 = np.sort(_instance_scores(err, mask, np.asarray(rows_d1, np.int64), Method.COPULA), axis=0)
         x_max, beta = tail_fit(d1)
         partial = cls(d1, np.zeros(0), x_max, beta)
-        scores = np.sort(_joint_scores(partial, err, mask, np.asarray(rows_d2, np.int64), "right"))
+        scores = np.sort(_joint_scores(partial, err, mask, np.asarray(rows_d2, np.int64)))
         s_max, beta2 = (float(v[0]) for v in tail_fit(scores[:, None]))
         joint = (s_max, beta2) if math.isfinite(s_max) and math.isfinite(beta2) and beta2 > 0 else (math.inf, 0.0)
         return cls(d1, scores, x_max, beta, joint)
@@ -167,35 +157,34 @@ class CopulaBasis:
         """Per instance of ``rows``, the smallest D2 rank whose radii cover it (``j*``, in 1..n2 + 1), and for
         ``j* = n2 + 1`` the smallest level in the joint tail that covers it (NaN otherwise).
 
-        The instance's score with strict counts, ``s`` (``#{D1 < e}`` per cell, the tail beyond), is at most a
-        threshold score ``c`` exactly when its error is within the radii of ``c`` in every cell of one mode; so
+        The instance's score ``s`` (the joint score) is at most a threshold score ``c`` exactly when its error is
+        within the radii of ``c`` in every cell of one mode (the radii are ``max{e : G(e) <= c}``); so
         ``j* = #{D2 scores < s} + 1``, and at most the first rank with an infinite D2 score. Above every D2 score,
         ``s <= c(l)`` exactly when ``l >= 1 - exp(-(s - s_max) / beta2) / (n2 + 1)`` (1 without a joint tail).
         """
         rows = np.asarray(rows, np.int64)
-        s_left = _joint_scores(self, err, mask, rows, "left")
+        s = _joint_scores(self, err, mask, rows)
         k_inf = int(np.searchsorted(self.d2_scores, np.inf, side="left")) + 1
-        jstar = np.minimum(np.searchsorted(self.d2_scores, s_left, side="left") + 1, k_inf).astype(np.int64)
+        jstar = np.minimum(np.searchsorted(self.d2_scores, s, side="left") + 1, k_inf).astype(np.int64)
         s_max, beta2 = self.joint_tail
         with np.errstate(invalid="ignore", over="ignore"):
-            tail_level = 1.0 - np.exp(-(s_left - s_max) / beta2) / (self.n2 + 1) if beta2 > 0 else np.ones(rows.size)
-        tail_level = np.where(np.isfinite(s_left), tail_level, 1.0)
+            tail_level = 1.0 - np.exp(-(s - s_max) / beta2) / (self.n2 + 1) if beta2 > 0 else np.ones(rows.size)
+        tail_level = np.where(np.isfinite(s), tail_level, 1.0)
         return jstar, np.where(jstar > self.n2, tail_level, np.nan)
 
     def radii(self, level: NDArrayFloat) -> NDArrayFloat:
         """(n, T, 2) radii of the regions at ``level`` (n,): 0 below level 0 (empty), +inf at level 1 and where the
         threshold score is infinite (a D2 score beyond a cell without a tail, or no joint tail)."""
         level = np.asarray(level, dtype=np.float64)
-        n2, n1 = self.n2, self.n1
+        n2 = self.n2
         k = np.ceil(np.clip(level, 0.0, 1.0) * (n2 + 1) - RANK_TOLERANCE).astype(np.int64)
         s_max, beta2 = self.joint_tail
         with np.errstate(divide="ignore", invalid="ignore"):
             beyond = s_max + beta2 * np.log(1.0 / ((1.0 - np.minimum(level, 1.0)) * (n2 + 1))) if beta2 > 0 else np.inf
         c = np.where((k >= 1) & (k <= n2), self.d2_scores[np.clip(k - 1, 0, n2 - 1)], beyond)
-        inside = self.sorted_d1[np.clip(np.where(c < n1, c, 0), 0, n1 - 1).astype(np.int64)]
-        with np.errstate(invalid="ignore"):
-            tail = self.tail_max[None] + self.tail_beta[None] * (np.where(np.isfinite(c), c, n1) - n1)[:, None, None]
-        q = np.where((c < n1)[:, None, None], inside, tail)
+        # the radii of each distinct threshold score once (the levels of many instances share a few ranks)
+        uniq, inv = np.unique(np.where(np.isfinite(c), c, np.inf), return_inverse=True)
+        q = copula_radii(self.sorted_d1, uniq, (self.tail_max, self.tail_beta))[inv.reshape(-1)]
         q = np.where((~np.isfinite(c))[:, None, None] | (level >= 1.0)[:, None, None], np.inf, q)
         return np.where(((level <= 0.0) | (k < 1))[:, None, None], 0.0, q)
 
