@@ -25,7 +25,9 @@ from fractions import Fraction
 import numpy as np
 
 from replay.calibration import Coverage, Guarantee, best_mode_abs_err
-from replay.calibration.ranks import _count_leq, pac_rank, tail_excess, tail_fit
+from replay.calibration.ranks import (
+    _bracket_cdf, _count_leq, _float_bisect, _segment_cdf, pac_rank, tail_excess, tail_fit, tie_ends,
+)
 from replay.calibration.units import unit_index, unit_scores
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -143,11 +145,14 @@ def weighted_copula_radii(
     """CopulaCPTS radii under instance weights, for many resamples at once.
 
     With integer weights (bootstrap counts) the weighted calibration is the unweighted one on the multiset:
-    ``F_tc(x)`` is the weight of the D1 values ``<= x`` up to the multiset's largest value, and ``W1 + z`` beyond
-    it, ``z`` the excess in scales of the tail fitted to the multiset (``replay.calibration.ranks.tail_fit``);
-    the joint score of a D2 instance is ``min_k max_tc F_tc(e_iktc)``; the level ``m`` is the weighted
-    ``ceil((1 - alpha)(W2 + 1))``-th smallest score (W2 the total D2 weight); and ``q_tc = sup{x : F_tc(x) <= m}``,
-    the first sorted D1 value where the cumulative weight exceeds ``m``, or ``x_max + beta (m - W1)`` in the tail.
+    ``F_tc(x)`` is the multiset's interpolated CDF (``replay.calibration.ranks.interp_cdf``: the weight of the D1
+    values ``<= x`` at each value present, linear between consecutive values present and from (0, 0)) up to the
+    multiset's largest value, and ``W1 + z`` beyond it, ``z`` the excess in scales of the tail fitted to the
+    multiset (``replay.calibration.ranks.tail_fit``); the joint score of a D2 instance is
+    ``min_k max_tc F_tc(e_iktc)``; the level ``m`` is the weighted ``ceil((1 - alpha)(W2 + 1))``-th smallest score
+    (W2 the total D2 weight); and ``q_tc = max{x : F_tc(x) <= m}``, F's inverse on the segment holding ``m`` (or
+    ``x_max + beta (m - W1)`` in the tail), refined to the last float as ``replay.calibration.ranks.copula_radii``
+    does.
     Infinite when the rank exceeds W2 or ``m`` lies beyond a cell without a tail, as in ``replay.calibration``. With all weights 1 this is exactly ``replay.calibration.calibrate`` (every D2
     instance its own unit) or, with a unit-level ``prep``, the cell of ``calibrate_scenarios``. With a
     unit-level ``prep`` the D2 scores are the units' (see :func:`prepare_copula`), each weighted by its unit's
@@ -179,21 +184,25 @@ def weighted_copula_radii(
         order_u = np.argsort(prep.unit_of, kind="stable")
         starts_u = np.flatnonzero(np.r_[True, prep.unit_of[order_u][1:] != prep.unit_of[order_u][:-1]])
     cells = np.arange(c)
-    # int32 CDF values and two float64 temporaries per D2 score; the D1 weights, their sums and the tail fit's
-    # temporaries per D1 value
-    block = max(1, min(_CHUNK_ELEMENTS // max(1, 3 * n2 * k * c), _CHUNK_ELEMENTS // max(1, 4 * n1 * c)))
+    ends = tie_ends(np.ascontiguousarray(prep.sorted_d1.T)).T  # (n1, C) count <= each sorted value, unweighted
+    # the first sorted position of each value's tie group
+    starts = np.where(np.r_[np.ones((1, c), bool), prep.sorted_d1[1:] != prep.sorted_d1[:-1]], np.arange(n1)[:, None], 0)
+    starts = np.maximum.accumulate(starts, axis=0)
+    # int32 CDF values and about eight float64 temporaries per D2 score; the D1 weights, their sums, the
+    # present-value tables and the tail fit's temporaries per D1 value
+    block = max(1, min(_CHUNK_ELEMENTS // max(1, 8 * n2 * k * c), _CHUNK_ELEMENTS // max(1, 8 * n1 * c)))
     for start in range(0, r_total, block):  # blocks of resamples bound memory; each block is vectorised
         sl = slice(start, start + block)
         rb = w1i[sl].shape[0]
+        w_sorted = w1i[sl][:, prep.order_d1]  # (rb, n1, C) weight of each sorted value
         cum = np.zeros((rb, n1 + 1, c), dtype=np.int32)
-        np.cumsum(w1i[sl][:, prep.order_d1], axis=1, out=cum[:, 1:])  # (rb, n1, C) weight up to each sorted value
+        np.cumsum(w_sorted, axis=1, out=cum[:, 1:])  # (rb, n1, C) weight up to each sorted value
         total1 = cum[:, -1, 0].astype(np.int64)
-        x_max, beta = tail_fit(prep.sorted_d1, w1i[sl][:, prep.order_d1])  # (rb, C) each
-        cdf = cum[:, prep.counts_d2, cells]  # (rb, n2, K, C) weighted F at every score, in range
-        in_tail = cdf >= total1[:, None, None, None]
-        cell = np.where(in_tail, total1[:, None, None, None] + tail_excess(prep.abs_d2[None], x_max[:, None, None], beta[:, None, None]), cdf)
+        x_max, beta = tail_fit(prep.sorted_d1, w_sorted)  # (rb, C) each
+        tabs = _present_tables(w_sorted > 0, cum, prep.sorted_d1, ends)
+        cell = _weighted_cdf(tabs, cum, prep.abs_d2, prep.counts_d2, total1, x_max, beta)  # (rb, n2, K, C)
         per_mode = np.where(prep.mask_d2[None], cell.max(axis=3), np.inf)
-        del cdf, in_tail, cell
+        del cell
         score = per_mode.min(axis=2)  # (rb, n2)
         if prep.unit_of is not None:
             score = np.maximum.reduceat(score[:, order_u], starts_u, axis=1)  # (rb, U)
@@ -207,14 +216,82 @@ def weighted_copula_radii(
             pos = np.argmax(cw >= need[:, None], axis=1)
             m = s_sorted[np.arange(rb), pos]
             ok &= np.isfinite(m)
-            above = cum[:, 1:, :] > m[:, None, None]  # (rb, n1, C)
-            j = np.argmax(above, axis=1)  # first sorted D1 value whose cumulative weight exceeds m
-            with np.errstate(invalid="ignore"):
-                tail_q = x_max + beta * (m - total1)[:, None]  # the level in the tail: G(e) <= m iff e <= this
-            q = np.where(above.any(axis=1), prep.sorted_d1[j, cells[None, :]], tail_q)  # (rb, C)
-            q = np.where(ok[:, None], q, np.inf)
-            out[sl, a_i] = q.reshape(rb, t, 2)
+            m = np.where(ok, m, 0.0)
+            lo, hi, c_a, n_b = _weighted_bracket(tabs, cum, starts, prep.sorted_d1, m, total1, x_max, beta)
+            lo, hi = np.where(ok[:, None], lo, 0.0), np.where(ok[:, None], hi, 0.0)
+            g = _bracket_cdf(lo, hi, c_a, n_b, total1[:, None], x_max, beta)
+            q = _float_bisect(g, lo, hi, m[:, None])
+            out[sl, a_i] = np.where(ok[:, None], q, np.inf).reshape(rb, t, 2)
     return out
+
+
+def _present_tables(present: NDArrayBool, cum: np.ndarray, x: NDArrayFloat, ends: NDArrayInt) -> tuple[np.ndarray, ...]:
+    """Per resample and cell, the knots of the multiset's interpolated CDF as lookups by sorted position p.
+
+    Args:
+        present: (rb, n1, C) True where the sorted value has weight > 0.
+        cum: (rb, n1 + 1, C) weight of the sorted positions < p.
+        x: (n1, C) the sorted values; ends: (n1, C) their unweighted tie ends (``tie_ends``).
+
+    Returns:
+        ``(prev, v_a, v_b, n_b, ends)``, the first four (rb, n1 + 1, C) for a query whose unweighted count is p:
+        ``prev`` the largest present position < p (-1: none); ``v_a`` its value (0 when none), the lower knot;
+        ``v_b`` the smallest present value at a position >= p, the upper knot, and ``n_b`` the weight <= it (both
+        those of the largest value when none is present there: the query is then in the tail).
+    """
+    rb, n1, c = present.shape
+    pos = np.arange(n1)[None, :, None]
+    cells = np.arange(c)[None, None, :]
+    prev = np.full((rb, n1 + 1, c), -1, np.int64)
+    prev[:, 1:] = np.maximum.accumulate(np.where(present, pos, -1), axis=1)
+    nxt = np.full((rb, n1 + 1, c), n1 - 1, np.int64)
+    nxt[:, :-1] = np.minimum.accumulate(np.where(present, pos, n1 - 1)[:, ::-1], axis=1)[:, ::-1]
+    v_a = np.where(prev >= 0, x[np.maximum(prev, 0), cells], 0.0)
+    v_b = x[nxt, cells]
+    n_b = np.take_along_axis(cum, ends[nxt, cells], axis=1).astype(np.float64)  # exact
+    return prev, v_a, v_b, n_b, ends
+
+
+def _weighted_cdf(tabs: tuple[np.ndarray, ...], cum: np.ndarray, e: NDArrayFloat, counts: NDArrayInt,
+                  total1: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat) -> NDArrayFloat:
+    """The multiset's interpolated CDF at the D2 errors ``e`` (m, K, C) (``counts``: the unweighted count <= e per
+    cell; ``cum`` as in :func:`_present_tables`), for every resample: (rb, m, K, C); the same float expression as ``replay.calibration.ranks.interp_cdf``
+    on the same knots, so unit weights give its scores to the bit."""
+    _, v_a, v_b, n_b, _ = tabs
+    rb, n_pos, c = v_a.shape
+    flat = (counts * c + np.arange(c))[None] + (np.arange(rb) * (n_pos * c))[:, None, None, None]
+    c_w = cum.reshape(-1).take(flat)  # weight <= e
+    in_tail = np.nonzero(c_w >= total1[:, None, None, None])  # no present value above e: the fitted tail
+    c_w = c_w.astype(np.float64)  # exact: the same floats in _segment_cdf
+    g = _segment_cdf(e[None], c_w, v_a.reshape(-1).take(flat), v_b.reshape(-1).take(flat), n_b.reshape(-1).take(flat))
+    if in_tail[0].size:
+        r, cc = in_tail[0], in_tail[3]
+        g[in_tail] = total1[r] + tail_excess(e[in_tail[1:]], x_max[r, cc], beta[r, cc])
+    return g
+
+
+def _weighted_bracket(tabs: tuple[np.ndarray, ...], cum: np.ndarray, starts: NDArrayInt, x: NDArrayFloat,
+                      m: NDArrayFloat, total1: NDArrayInt, x_max: NDArrayFloat, beta: NDArrayFloat
+                      ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt, NDArrayInt]:
+    """Per resample and cell, the knots (v_a, c_a), (v_b, n_b) of the segment holding the level ``m`` (rb,), or in
+    the tail ``x_max`` (``c_a = W1``) and one tail scale beyond the analytic inverse, as
+    ``replay.calibration.ranks._radius_bracket`` brackets it."""
+    prev, ends = tabs[0], tabs[4]
+    rb, _, c = cum.shape
+    cells = np.arange(c)[None, :]
+    r2 = np.arange(rb)[:, None]
+    j = np.argmax(cum[:, 1:, :] > m[:, None, None], axis=1)  # (rb, C) the first value whose cumulative weight > m
+    v_b = x[j, cells]
+    below = prev[r2, starts[j, cells], cells]  # the largest value present below v_b's tie group
+    v_a = np.where(below >= 0, x[np.maximum(below, 0), cells], np.minimum(0.0, v_b))
+    in_tail = (m >= total1)[:, None]
+    with np.errstate(invalid="ignore", over="ignore"):
+        hi_tail = np.where(beta > 0, x_max + beta * (m - total1 + 1.0)[:, None], x_max)
+    c_a = cum[r2, starts[j, cells], cells].astype(np.int64)  # the weight below v_b's tie group: G on [v_a, v_b)
+    n_b = cum[r2, ends[j, cells], cells].astype(np.int64)  # the weight <= v_b
+    w1 = np.broadcast_to(total1[:, None], c_a.shape)
+    return (np.where(in_tail, x_max, v_a), np.where(in_tail, hi_tail, v_b), np.where(in_tail, w1, c_a),
+            np.where(in_tail, w1, n_b))
 
 
 def critical_time_from_radii(q_sd_m: NDArrayFloat, c: float, r: float, step_s: float) -> NDArrayFloat:
