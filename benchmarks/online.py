@@ -341,6 +341,51 @@ def run_real(shared: Path, work: Path, methods: tuple[str, ...]) -> list[dict[st
     return out
 
 
+def run_real_from_sim(shared: Path, work: Path, methods: tuple[str, ...], sim_seed: int = 7001,
+                      horizon_s: float = 2.0) -> list[dict[str, Any]] | None:
+    """The Autoware recording again, as a user would run it when the drive is too short to calibrate on: the same
+    lane baseline (``uqreplay predict --model lane --horizon-s 2``) on a simulated drive (seed ``sim_seed``, 300 s,
+    outside the simulated rows' seeds) is calibrated and saved, and the real drive is replayed with that calibration
+    applied (offline) and as each online rule's warm start (``--calibrator online --calibration FILE``). A 2 s
+    horizon leaves outcomes to learn from within the 11 s drive (at 6 s, none arrives before the last complete
+    prediction is made). Everything goes through the CLI; the figures are read from the runs' summary.json."""
+    rec = shared / "autoware" / "av2_0a1e6f0a_autoware.mcap"
+    if not rec.exists():
+        print(f"\nreal log from a simulated calibration: {rec} not found; skipped")
+        return None
+
+    def cli(*args: str) -> None:
+        subprocess.run([sys.executable, "-m", "replay.cli", *args], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    sim, sim_lane, real_lane, cal = (work / n for n in ("sim.mcap", "sim_lane.mcap", "real_lane.mcap", "sim_cal.json"))
+    topic = ("--topic", "predictions=/prediction/baseline_lane")
+    cli("simulate", "--seed", str(sim_seed), "--duration-s", "300", "-o", str(sim))
+    cli("predict", str(sim), "--out", str(sim_lane), "--model", "lane", "--rate-hz", "2", "--horizon-s", str(horizon_s))
+    cli("predict", str(rec), "--out", str(real_lane), "--model", "lane", "--horizon-s", str(horizon_s))
+    cli(str(sim_lane), "--out-dir", str(work / "sim_out"), "--no-mcap", "--no-rrd", "--save-calibration", str(cal), *topic)
+    out = []
+    for m in (x for x in methods if x != "offline"):
+        d = work / f"real_{m}"
+        cli(str(real_lane), "--out-dir", str(d), "--no-mcap", "--no-rrd", "--calibrator", "online", "--online-method", m,
+            "--calibration", str(cal), *topic)
+        summary = json.loads((d / "real_lane.summary.json").read_text())
+        for key, pred in summary["predictors"].items():
+            for label, sc in pred["scenarios"].items():
+                for alpha, c in sc["alphas"].items():
+                    if c.get("n_online"):
+                        out.append({"method": m, "predictor": key, "label": label, "alpha": float(alpha), "online": c})
+    print(f"\n### real log from a simulated calibration: {rec.name} + predict --model lane --horizon-s {horizon_s:g}, "
+          f"warm-started from the same baseline's calibration on simulated drive {sim_seed}\n")
+    print("| class | alpha | method | scored | online coverage | whole plane | online area m2 | offline coverage | offline area m2 |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in sorted(out, key=lambda r: (r["label"], -r["alpha"], r["method"])):
+        c, off = r["online"], r["online"]["offline"]
+        print(f"| {r['label']} | {r['alpha']:g} | {r['method']} | {c['n_online']} | {_f(c['coverage'])} | {c['n_infinite']} "
+              f"| {_f(c['mean_box_area_m2'], '.1f')} | {_f(off['coverage'])} | {_f(off['mean_box_area_m2'], '.1f')} |")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=20, help="drives per shift kind (seeds 1..N)")
@@ -386,6 +431,7 @@ def main(argv: list[str] | None = None) -> int:
             out["simulated"] = {"records": records, "rows": rows}
         if not args.no_real:
             out["real"] = run_real(args.shared, work, methods)
+            out["real_from_sim"] = run_real_from_sim(args.shared, work, methods)
     print(f"\nwall time {time.perf_counter() - start:.0f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
