@@ -36,6 +36,8 @@ from collections import defaultdict
 from pathlib import Path
 mode, path = sys.argv[1], Path(sys.argv[2])
 workers = int(sys.argv[3]) if len(sys.argv) > 3 else 1
+# The tree measured, first on sys.path whatever the working directory, PYTHONPATH or an editable install say
+sys.path.insert(0, sys.argv[4])
 stages = defaultdict(float)
 
 def timed(mod, name, key):
@@ -168,6 +170,8 @@ try:  # the high-water mark of this process alone (ru_maxrss can carry a spawnin
 except (OSError, IndexError):
     pass
 child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # the largest worker process
+replay = sys.modules.get("replay")
+extra["replay_file"] = getattr(replay, "__file__", None)  # the package measured (None: the bare read imports none)
 print(json.dumps({"seconds": dt, "peak_rss_mb": rss, "worker_rss_mb": child, **extra}))
 '''
 
@@ -219,6 +223,8 @@ def print_whole_job(rows: list[tuple]) -> None:
                  *(f"{st.get(k, 0.0):.2f}" for k in WHOLE_JOB_STAGES), f"{mcap:.2f}", f"{rrd:.2f}",
                  f"{job['peak_rss_mb']:.0f} ({job['worker_rss_mb']:.0f})"]
         print("| " + " | ".join(cells) + " |")
+    for label in dict.fromkeys(r[1] for r in rows):
+        print(f"[{label}] the children imported " + ", ".join(sorted({r[3]['replay_file'] for r in rows if r[1] == label})))
     for path, label, bare, job, paired in rows:
         if len(paired) > 1:
             print(f"rounds, {path.name} [{label}]: job / bare of the same round: " + "  ".join(f"{r:.1f}" for r in paired)
@@ -245,15 +251,20 @@ def measure(mode: str, path: Path, numba: bool = True, workers: int = 1, spill: 
     # theirs). Some sandboxes set PYTHONDONTWRITEBYTECODE, and every child would then compile uqreplay's
     # modules from source, about 0.1 s that the bare read does not pay. The warm-up child writes them.
     env.pop("PYTHONDONTWRITEBYTECODE", None)
-    if tree is not None:
-        env["PYTHONPATH"] = str(tree)
-    # ``python -c`` puts the working directory first on sys.path: run another tree's child from that tree, or the
-    # checkout the benchmark runs in would be imported instead of it
-    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path.resolve()), str(workers)], capture_output=True,
-                         text=True, env=env, cwd=str(tree) if tree is not None else None)
+    # The child imports ``tree`` (default: this checkout) and nothing else: ``python -c`` puts the working directory
+    # first on sys.path, before PYTHONPATH, so the child runs in the tree, is given it as PYTHONPATH, and puts it first
+    # on sys.path itself; the package it imported is checked below.
+    tree = (tree or HERE.parent).resolve()
+    env["PYTHONPATH"] = str(tree)
+    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path.resolve()), str(workers), str(tree)],
+                         capture_output=True, text=True, env=env, cwd=str(tree))
     if out.returncode:
         raise SystemExit(f"benchmark child {mode} failed:\n{out.stderr}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    imported = res.get("replay_file")
+    if imported is not None and not Path(imported).resolve().is_relative_to(tree):
+        raise SystemExit(f"benchmark child {mode} imported {imported}, not the tree {tree}")
+    return res
 
 
 def simulated_log(size_mb: float, seed: int) -> Path:
