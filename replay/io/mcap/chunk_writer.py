@@ -12,7 +12,6 @@ the summary, as mcap's writer does (the data section's CRC is 0: not computed, a
 from __future__ import annotations
 
 import struct
-import zlib
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import BinaryIO
@@ -26,6 +25,7 @@ from mcap.records import (
     Statistics, SummaryOffset,
 )
 
+from replay.io.mcap.crc import crc32
 from replay.io.mcap.records import MCAP_MAGIC
 
 _RECORD = struct.Struct("<BQ")
@@ -222,7 +222,7 @@ class ChunkFileWriter:
         records = b"".join(parts)
         payload = self._zstd.compress(records)
         msgs = ChunkMessages(cids, times, offsets)
-        head = _CHUNK_HEAD.pack(int(times.min()), int(times.max()), len(records), zlib.crc32(records), 4) + b"zstd"
+        head = _CHUNK_HEAD.pack(int(times.min()), int(times.max()), len(records), crc32(records), 4) + b"zstd"
         self.add_chunk(head, payload, "zstd", len(records), msgs)
 
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
@@ -266,7 +266,7 @@ class ChunkFileWriter:
         for o in offsets:
             o.write(b)
         summary = b.end()
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), zlib.crc32(summary))
+        crc = crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), crc32(summary))
         self._write(summary)
         self._record(Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc))
         self._write(MCAP_MAGIC)

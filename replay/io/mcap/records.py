@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import io
 import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import BinaryIO
@@ -30,6 +29,8 @@ from mcap.records import (
     AttachmentIndex, Channel, ChunkIndex, Message, MetadataIndex, Schema, Statistics,
 )
 from mcap.summary import Summary
+
+from replay.io.mcap.crc import crc32
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -140,7 +141,7 @@ def chunk_data(body: bytes) -> bytes:
         got = f"more than {size}" if len(records) > size else str(len(records))
         raise RecordError(f"the chunk's records are {got} bytes once decompressed, not the {size} it states")
     if crc:
-        actual = zlib.crc32(records)
+        actual = crc32(records)
         if actual != crc:
             raise ChunkCRCError(f"the chunk's CRC does not match: {crc:#010x} in the file, {actual:#010x} computed")
     return records
@@ -246,7 +247,7 @@ class RecordStream:
         f, size = self._f, self.size
         f.seek(0)
         head = f.read(len(MCAP_MAGIC))
-        crc = zlib.crc32(head)
+        crc = crc32(head)
         pos = len(head)
         unpack = RECORD_HEAD.unpack
         while True:
@@ -266,9 +267,9 @@ class RecordStream:
                     f"{left} are left before the end of the file" if left >= 0 else "the file ends inside its length"))
                 return
             if op not in self._ops and op not in (OP_DATA_END, OP_FOOTER):
-                crc = zlib.crc32(head, crc)
+                crc = crc32(head, crc)
                 for _ in range(0, length, _BLOCK):
-                    crc = zlib.crc32(f.read(min(_BLOCK, pos + 9 + length - f.tell())), crc)
+                    crc = crc32(f.read(min(_BLOCK, pos + 9 + length - f.tell())), crc)
                 pos += 9 + length
                 continue
             body = f.read(length)
@@ -279,7 +280,7 @@ class RecordStream:
                         self.data_crc = (expected, crc)
                 self.reached_end = True
                 return
-            crc = zlib.crc32(body, zlib.crc32(head, crc))
+            crc = crc32(body, crc32(head, crc))
             yield op, pos, body
             pos += 9 + length
 
@@ -320,7 +321,7 @@ def read_summary_section(f: BinaryIO, size: int) -> SummaryRead:
     f.seek(start)
     section = f.read(footer_at - start)
     if crc:
-        actual = zlib.crc32(footer[: FOOTER_SIZE - 4], zlib.crc32(section))  # up to the CRC field itself
+        actual = crc32(footer[: FOOTER_SIZE - 4], crc32(section))  # up to the CRC field itself
         if actual != crc:
             return SummaryRead(None, f"its CRC does not match: {crc:#010x} in the footer, {actual:#010x} computed", True)
     try:
