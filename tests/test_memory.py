@@ -76,3 +76,30 @@ def test_keeping_freed_memory_stops_batches_refaulting_their_pages() -> None:
     env = {**clean, "MALLOC_TRIM_THRESHOLD_": "131072"}
     out = subprocess.run([sys.executable, "-c", _REUSE], capture_output=True, text=True, check=True, env=env)
     assert out.stdout.split()[0] == "False"
+
+
+_ARROW = """
+import os, pyarrow as pa
+from replay.runtime.memory import release_free_memory
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+# Record batches of a few MB, as a table's reader makes them, every other one kept: the pool keeps the freed ones'
+# pages (its segments hold live batches too), and glibc's malloc_trim cannot see them.
+batches = [pa.array([bytes(64)] * (1 << 15), pa.binary(64)) for _ in range(64)]  # 2 MB each
+del batches[::2]
+before = rss()
+release_free_memory()
+print(pa.default_memory_pool().backend_name, before, rss())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="malloc_trim is glibc's (Linux)")
+def test_arrows_freed_pages_go_back_to_the_os() -> None:
+    pytest.importorskip("pyarrow")
+    out = subprocess.run([sys.executable, "-c", _ARROW], capture_output=True, text=True, check=True)
+    backend, before, after = out.stdout.split()
+    assert backend in {"mimalloc", "jemalloc", "system"}
+    if backend == "system":
+        pytest.skip("Arrow allocates through malloc here: the glibc test covers it")
+    assert float(before) - float(after) > 40, (before, after)
