@@ -144,6 +144,16 @@ elif mode == "main":
     except ImportError:  # older trees: run is in replay.pipeline itself
         PR = P
     from replay.cli import cli
+    try:  # the job's stage clock resets the high-water mark at each stage: keep the largest before each reset
+        import replay.runtime.stage_clock as SC
+        _reset, _peaks = SC.reset_peak_rss, [0]
+
+        def _keep_then_reset():
+            _peaks[0] = max(_peaks[0], int([l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]))
+            return _reset()
+        SC.reset_peak_rss = _keep_then_reset
+    except (ImportError, AttributeError, OSError, IndexError):  # older trees: no stage clock
+        _peaks = [0]
     # The stages where the main job looks them up (the same names in older trees): the evaluation's own parts are
     # module functions that evaluate() calls by name.
     timed(PR, "run_alignment", "read pass")
@@ -167,6 +177,8 @@ dt = time.perf_counter() - t
 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 try:  # the high-water mark of this process alone (ru_maxrss can carry a spawning parent's into a child)
     rss = int([l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]) / 1024
+    if mode == "main":  # and the marks before the stage clock's resets
+        rss = max(rss, _peaks[0] / 1024)
 except (OSError, IndexError):
     pass
 child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # the largest worker process
