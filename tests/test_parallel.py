@@ -237,18 +237,6 @@ def test_a_malformed_message_in_a_workers_range_stops_the_pass_with_its_line(dem
     assert mp.active_children() == []
 
 
-def test_the_agent_count_comes_without_building_the_whole_tracks(demo_log) -> None:
-    """LogContents.num_agents (the main job's table, the summary) is the whole tracks' count, from an empty window
-    where the tracks are spilled: the whole tracks are not built (on the 514 MB log they took 68 MB and left 150 MB
-    of fragmented heap before the annotated MCAP)."""
-    for workers in (1, 2):
-        contents = log_mod.read_log(demo_log, ReadConfig(workers=workers))
-        n = contents.num_agents
-        assert contents.track_source._full is None
-        assert n == contents.tracks.num_agents > 100
-        assert contents.num_agents == n  # and from the whole tracks once they are built
-
-
 def test_a_track_window_holds_what_was_asked_and_is_reused_inside_itself(demo_log) -> None:
     """TrackSource.window builds a window a quarter of its span wider on each side: it holds every row of
     the seconds asked for (the same rows as the whole tracks have there), and a later request inside it gets

@@ -62,14 +62,6 @@ class TrackSource:
             self._last = None
         return self._full
 
-    def num_agents(self) -> int:
-        """Agents of the whole tracks, without building them where windows are kept: a window lists every agent
-        (an empty one, of no time, costs nothing), where the whole tracks of a long log take tens of MB and leave
-        the heap fragmented (the main job's tables print this count before the annotated MCAP)."""
-        if self._window is None or self._full is not None:
-            return self.full().num_agents
-        return self._window(1, 0).num_agents
-
     def window(self, t_lo_ns: int, t_hi_ns: int) -> Tracks:
         """At least the observations in [t_lo_ns, t_hi_ns], every agent listed with its index in :meth:`full`.
 
@@ -109,11 +101,6 @@ class LogContents:
     def tracks(self) -> Tracks:
         """Every agent's whole track (built on first use)."""
         return self.track_source.full()
-
-    @property
-    def num_agents(self) -> int:
-        """Number of agents in the tracks (without building the whole tracks where they are spilled)."""
-        return self.track_source.num_agents()
 
     @property
     def prediction_channels(self) -> list[ChannelInfo]:
