@@ -256,22 +256,3 @@ def test_a_track_window_holds_what_was_asked_and_is_reused_inside_itself(demo_lo
     np.testing.assert_array_equal(w.xy_m[got], full.xy_m[inside])
     np.testing.assert_array_equal(w.agent_index[got], full.agent_index[inside])
     assert w.agent_ids.tolist() == full.agent_ids.tolist()
-
-
-@needs_fork
-def test_a_stream_read_ahead_keeps_order_errors_and_stops_its_worker_and_thread() -> None:
-    import threading
-
-    got = list(stream_from_worker(lambda: _numbered(2000), lambda item: len(item[2]), batch_bytes=1000, ahead=2))
-    assert [i for i, _, _ in got] == list(range(2000))
-    seen = []
-    with pytest.raises(LogFormatError, match=r"^topic /p at log time 705: field 'xy_m' is malformed$"):
-        for i, _, _ in stream_from_worker(lambda: _numbered(2000, fail_at=705), lambda item: 100, batch_bytes=1000, ahead=3):
-            seen.append(i)
-    assert seen == list(range(705))
-    stream = stream_from_worker(lambda: _numbered(10**7), lambda item: 100, batch_bytes=10_000, ahead=2)
-    assert next(stream)[0] == 0
-    assert len(mp.active_children()) == 1
-    stream.close()  # the worker is blocked on a full pipe and the thread on a full queue: both end
-    assert mp.active_children() == []
-    assert not [t for t in threading.enumerate() if t.name == "stream-read-ahead"]

@@ -18,10 +18,8 @@ from __future__ import annotations
 import ctypes
 import multiprocessing as mp
 import os
-import queue
 import signal
 import sys
-import threading
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
@@ -153,7 +151,7 @@ def run_jobs(
 
 
 def stream_from_worker(
-    produce: Callable[[], Iterable[T]], size: Callable[[T], int], batch_bytes: int = 8 << 20, ahead: int = 0
+    produce: Callable[[], Iterable[T]], size: Callable[[T], int], batch_bytes: int = 8 << 20
 ) -> Iterator[T]:
     """The items of ``produce()``, computed on a forked worker process and yielded here, in order.
 
@@ -167,9 +165,6 @@ def stream_from_worker(
         produce: makes the item iterator; called in the worker (it sees this process's state at the fork).
         size: the size of an item in bytes, for the batches.
         batch_bytes: about how many bytes go in one batch.
-        ahead: above 0, a thread here reads up to that many batches ahead of the consumer, so the worker goes on
-            while the consumer is busy (it would otherwise wait, a batch sent, until the consumer reads the pipe
-            again); the memory held grows by as many batches.
     """
     if not can_fork():
         yield from produce()
@@ -183,18 +178,10 @@ def stream_from_worker(
         proc.start()  # forked: produce is not pickled
     finally:
         send.close()
-    stop = threading.Event()
-    reader = None
-    if ahead > 0:
-        q: queue.Queue = queue.Queue(maxsize=ahead)
-        reader = threading.Thread(target=_read_ahead, args=(recv, q, stop), daemon=True, name="stream-read-ahead")
-        reader.start()
     try:
         while True:
             try:
-                kind, payload = recv.recv() if reader is None else q.get()
-                if kind == "eof":
-                    raise EOFError
+                kind, payload = recv.recv()
             except EOFError:
                 proc.join()
                 raise RuntimeError(f"worker process {proc.pid} ended without its results (exit code {proc.exitcode})") from None
@@ -205,36 +192,12 @@ def stream_from_worker(
             else:
                 return
     finally:
-        stop.set()
         if recv in _READ_ENDS:
             _READ_ENDS.remove(recv)
-        if reader is not None:  # the worker ends first, so that a read the thread is blocked in returns (EOF)
-            if proc.is_alive():
-                proc.terminate()
-            reader.join()
         recv.close()
         if proc.is_alive():
             proc.terminate()
         proc.join()
-
-
-def _read_ahead(recv: Any, q: queue.Queue, stop: threading.Event) -> None:
-    """The thread of ``stream_from_worker(ahead=...)``: the worker's messages into ``q``, then ("eof", None) if the
-    pipe closes before "done" or "error"; it returns as soon as ``stop`` is set."""
-    while not stop.is_set():
-        try:
-            msg = recv.recv()
-        except (EOFError, OSError):
-            msg = ("eof", None)
-        while True:
-            try:
-                q.put(msg, timeout=0.1)
-                break
-            except queue.Full:
-                if stop.is_set():
-                    return
-        if msg[0] != "items":
-            return
 
 
 def _widen_pipe(fd: int, size: int = 1 << 20) -> None:

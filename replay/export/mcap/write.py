@@ -227,8 +227,7 @@ def _streams(preds: list[_Predictor], make: Callable[[_Predictor], Iterator], si
     """One stream per predictor: made on a worker process each with ``workers`` above 1, else here."""
     warm()
     if workers > 1:
-        # Two batches read ahead: a worker goes on encoding while this process compresses and writes.
-        return [stream_from_worker(functools.partial(make, p), size, ahead=2) for p in preds]
+        return [stream_from_worker(functools.partial(make, p), size) for p in preds]
     return [make(p) for p in preds]
 
 
