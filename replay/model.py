@@ -327,6 +327,40 @@ class Tracks:
 
 
 @dataclass(frozen=True)
+class TrackOverview:
+    """What the exporters need of the whole tracks without their rows: the agents, the times, the extent.
+
+    Attributes:
+        agent_ids: (A,) str sorted agent ids, as :class:`Tracks` lists them.
+        category: (A,) str category per agent (its last observation's, as :class:`Tracks` keeps it).
+        is_ego: (A,) bool.
+        size_m: (A, 2) float64 length and width (the last observation's).
+        times_ns: (M,) int64 sorted unique observation times.
+        xy_lo, xy_hi: (2,) float64 the finite positions' minimum and maximum; None without a finite position.
+    """
+
+    agent_ids: np.ndarray
+    category: np.ndarray
+    is_ego: NDArrayBool
+    size_m: NDArrayFloat
+    times_ns: NDArrayInt
+    xy_lo: NDArrayFloat | None
+    xy_hi: NDArrayFloat | None
+
+    @property
+    def num_agents(self) -> int:
+        """Number of agents A."""
+        return int(self.agent_ids.shape[0])
+
+    @classmethod
+    def of(cls, tracks: Tracks) -> TrackOverview:
+        """The overview of tracks in memory."""
+        xy = tracks.xy_m[np.all(np.isfinite(tracks.xy_m), axis=1)]
+        lo, hi = (xy.min(axis=0), xy.max(axis=0)) if xy.size else (None, None)
+        return cls(tracks.agent_ids, tracks.category, tracks.is_ego, tracks.size_m, np.unique(tracks.t_ns), lo, hi)
+
+
+@dataclass(frozen=True)
 class ScenarioTags:
     """Scenario tags as logged: a nuPlan-style type name over a time span, for some agents or the whole scene.
 

@@ -136,7 +136,7 @@ def build_summary(result: Any, input_path: Path, config: dict[str, Any]) -> dict
             "size_bytes": input_path.stat().st_size,
             "reader": al.contents.report.reader,
             "warnings": al.warnings,
-            "agents": al.contents.tracks.num_agents,
+            "agents": al.contents.num_agents,
             "lanes": al.contents.lane_map.num_lanes if al.contents.lane_map is not None else 0,
             "scenario_tags": len(al.contents.tags),
             "scenario_source": al.scenario_source,

@@ -51,7 +51,7 @@ def print_alignment(result) -> None:
     c0 = result.contents
     lanes = c0.lane_map.num_lanes if c0.lane_map is not None else 0
     click.echo(
-        f"{c0.path}: {c0.tracks.num_agents} agents, {lanes} lanes, {len(c0.tags)} scenario tags "
+        f"{c0.path}: {c0.num_agents} agents, {lanes} lanes, {len(c0.tags)} scenario tags "
         f"(classes from {result.scenario_source})"
     )
     rows = []

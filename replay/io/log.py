@@ -34,54 +34,10 @@ from replay.io.store.spool import Spool, SpoolWriter, has_room, read_spool
 from replay.model import LaneMap, PredictionBatch, PredictorId, ScenarioTags, Tracks
 from replay.runtime.parallel import can_fork, default_workers, run_jobs
 from replay.runtime.tempfiles import make_temp_dir
+from replay.io.track_source import TrackSource
 
 TRACK_SCHEMAS = f"{native.SCHEMA_TRACKS} or autoware_perception_msgs/msg/TrackedObjects"
 PREDICTION_SCHEMAS = f"{native.SCHEMA_PREDICTIONS} or autoware_perception_msgs/msg/PredictedObjects"
-
-
-class TrackSource:
-    """A log's tracks, whole or by time window.
-
-    Native tracks are spilled to an anonymous temporary file while they are read (see
-    :mod:`replay.io.store.row_blocks`): the streaming pass aligns each batch against the window of its own seconds,
-    so its memory does not grow with the log. The whole :class:`Tracks` is built on first use of
-    :meth:`full` (the exporters draw the drive) and kept. Without windows (Autoware tracks, which are held in
-    memory) a window is the whole tracks.
-    """
-
-    def __init__(self, build: Callable[[], Tracks], window: Callable[[int, int], Tracks] | None = None) -> None:
-        self._build = build
-        self._window = window
-        self._full: Tracks | None = None
-        self._last: tuple[int, int, Tracks] | None = None  # the last window built: (t_lo, t_hi, its tracks)
-
-    def full(self) -> Tracks:
-        """Every agent's whole track."""
-        if self._full is None:
-            self._full = self._build()
-            self._last = None
-        return self._full
-
-    def window(self, t_lo_ns: int, t_hi_ns: int) -> Tracks:
-        """At least the observations in [t_lo_ns, t_hi_ns], every agent listed with its index in :meth:`full`.
-
-        A window is built a quarter of its span wider before and a whole span wider after, and kept; a later
-        request inside it gets it again: the streaming pass asks for nearly the same seconds once per predictor,
-        and its batches move forward in time, so one window serves the next batch too (on the 103 MB log, 0.084
-        to 0.06 s of building windows, against a quarter after). Alignment gives the same results on any window
-        that holds the one asked for (an observation outside it is farther than ``max_gap_s`` from every time
-        that batch interpolates).
-        """
-        if self._window is None or self._full is not None:
-            return self.full()
-        last = self._last
-        if last is not None and last[0] <= t_lo_ns and t_hi_ns <= last[1]:
-            return last[2]
-        span = max(0, t_hi_ns - t_lo_ns)
-        lo, hi = t_lo_ns - span // 4, t_hi_ns + span
-        tracks = self._window(lo, hi)
-        self._last = (lo, hi, tracks)
-        return tracks
 
 
 @dataclass
@@ -101,6 +57,11 @@ class LogContents:
     def tracks(self) -> Tracks:
         """Every agent's whole track (built on first use)."""
         return self.track_source.full()
+
+    @property
+    def num_agents(self) -> int:
+        """Number of agents with a track (without building the tracks)."""
+        return self.track_source.overview().num_agents
 
     @property
     def prediction_channels(self) -> list[ChannelInfo]:
@@ -224,7 +185,7 @@ def read_log(
     if aw_tracks.num_rows:  # Autoware tracks are held in memory: no windows
         source = TrackSource(lambda: _merge_tracks(acc.build(), aw_tracks.build()))
     else:
-        source = TrackSource(acc.build, acc.windows())
+        source = TrackSource(acc.build, acc.windows(), acc.overview, acc.at_times())
     if acc.rows + aw_tracks.num_rows == 0:
         raise MissingChannelError(
             f"{path}: track channel {tracks_ch[0].topic} has no readable messages; "

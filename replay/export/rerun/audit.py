@@ -139,10 +139,10 @@ def write_audit_rrd(path: Path, loaded: Any, audit: Any, cfg: RrdConfig | None =
             stream.set_log_time_enabled(False)
             stream.set_log_tick_enabled(False)
             stream.send_recording_name(f"audit {labels[1]} vs {labels[0]}")
-            stream.send_blueprint(audit_blueprint(labels, map_bounds(contents.lane_map, contents.tracks, cfg.y_up)),
+            stream.send_blueprint(audit_blueprint(labels, map_bounds(contents.lane_map, contents.track_source.overview(), cfg.y_up)),
                                   make_active=True, make_default=True)
             _log_map(stream, contents.lane_map, cfg.y_up)
-            _log_tracks(stream, contents.tracks, cfg)
+            _log_tracks(stream, contents.track_source, cfg)
             for palette, (label, store, ev) in enumerate(zip(labels, stores, evs, strict=True)):
                 pstats, sums = _log_predictions(stream, label, store, ev, alpha, cfg, None)
                 pstats.update(_log_metrics(stream, label, sums, alpha, palette, ev))

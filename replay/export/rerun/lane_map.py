@@ -18,17 +18,20 @@ from replay.export.rerun.style import (
     Z_LANE,
     _rgba,
 )
-from replay.model import LaneMap, Tracks
+from replay.model import LaneMap, TrackOverview
 from replay.typing import NDArrayFloat, NDArrayInt
 
 
-def map_bounds(lane_map: LaneMap | None, tracks: Tracks, y_up: bool, margin_m: float = 10.0) -> Bounds2D | None:
-    """Bounding box of the lane map (or of the tracks without a map), with a margin, in view coordinates."""
-    xy = lane_map.centerline_xy_m if lane_map is not None and lane_map.num_lanes else tracks.xy_m
-    xy = xy[np.all(np.isfinite(xy), axis=1)]
-    if xy.size == 0:
+def map_bounds(lane_map: LaneMap | None, tracks: TrackOverview, y_up: bool, margin_m: float = 10.0) -> Bounds2D | None:
+    """Bounding box of the lane map (or of the tracks' extent without a map), with a margin, in view coordinates."""
+    if lane_map is not None and lane_map.num_lanes:
+        xy = lane_map.centerline_xy_m[np.all(np.isfinite(lane_map.centerline_xy_m), axis=1)]
+        lo, hi = (xy.min(axis=0), xy.max(axis=0)) if xy.size else (None, None)
+    else:
+        lo, hi = tracks.xy_lo, tracks.xy_hi
+    if lo is None:
         return None
-    lo, hi = xy.min(axis=0) - margin_m, xy.max(axis=0) + margin_m
+    lo, hi = np.asarray(lo, np.float64) - margin_m, np.asarray(hi, np.float64) + margin_m
     if y_up:
         lo[1], hi[1] = -hi[1], -lo[1]
     return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])

@@ -115,13 +115,13 @@ def write_rrd(
             stream.send_recording_name(input_path.name)
             online = {k: e.online.config.label for k, e in result.evaluations.items() if e.online is not None}
             stream.send_blueprint(
-                build_blueprint(predictors, ALL_LABELS, map_bounds(contents.lane_map, contents.tracks, cfg.y_up), MCAP_TIMELINE,
+                build_blueprint(predictors, ALL_LABELS, map_bounds(contents.lane_map, contents.track_source.overview(), cfg.y_up), MCAP_TIMELINE,
                                 extra_tabs=online_tabs(predictors, online)),
                 make_active=True,
                 make_default=True,
             )
             stats["lanes"] = _log_map(stream, contents.lane_map, cfg.y_up)
-            stats.update(_log_tracks(stream, contents.tracks, cfg))
+            stats.update(_log_tracks(stream, contents.track_source, cfg))
             for palette, key in enumerate(predictors):
                 store = result.alignment.stores[key]
                 evaluation = result.evaluations[key]

@@ -10,7 +10,7 @@ from replay.export.rerun.columns import _static_style, _time_column, _view_xy
 from replay.export.rerun.config import RrdConfig
 from replay.export.rerun.selection import select_frames
 from replay.export.rerun.style import CATEGORY_COLORS, EGO, OTHER_AGENT, R_BOX, Z_AGENT, packed
-from replay.model import Tracks
+from replay.io.track_source import TrackSource
 from replay.typing import NDArrayFloat
 
 TRACK_TIMES_PER_SEND = 2048
@@ -32,41 +32,60 @@ def _aabb_half_sizes(size_m: NDArrayFloat, heading_rad: NDArrayFloat) -> NDArray
     return np.stack([length * c + width * s, length * s + width * c], axis=1) / 2.0
 
 
-def _log_tracks(stream: rr.RecordingStream, tracks: Tracks, cfg: RrdConfig) -> dict[str, int]:
-    """Agent boxes (labels = ids) and the ego, at the selected track times, one row per time."""
-    times = select_frames(tracks.t_ns, cfg.track_stride, cfg.max_track_frames)
-    stats = {"track_times_total": int(np.unique(tracks.t_ns).size), "track_times_logged": int(times.size), "boxes": 0}
+def _log_tracks(stream: rr.RecordingStream, source: TrackSource, cfg: RrdConfig) -> dict[str, int]:
+    """Agent boxes (labels = ids) and the ego, at the selected track times, one row per time.
+
+    The rows are read from ``source`` :data:`TRACK_TIMES_PER_SEND` selected times at a time (:meth:`TrackSource.at_times`),
+    so neither the whole tracks nor a long drive's box columns are ever built.
+    """
+    ov = source.overview()
+    times = select_frames(ov.times_ns, cfg.track_stride, cfg.max_track_frames)
+    stats = {"track_times_total": int(ov.times_ns.size), "track_times_logged": int(times.size), "boxes": 0}
     if times.size == 0:
         return stats
-    pos = np.searchsorted(times, tracks.t_ns)
-    on_time = (pos < times.size) & (times[np.minimum(pos, times.size - 1)] == tracks.t_ns)
-    ego_row = tracks.is_ego[tracks.agent_index]
-    shown = np.ones(tracks.num_agents, dtype=bool) if cfg.agents is None else np.isin(tracks.agent_ids, np.array(cfg.agents, dtype=str))
-    size = np.where(np.isfinite(tracks.size_m) & (tracks.size_m > 0), tracks.size_m, [4.5, 1.8])
-    category_color = packed(np.array([CATEGORY_COLORS.get(str(c).lower(), OTHER_AGENT) for c in tracks.category], dtype=np.uint8).reshape(-1, 4))
-    for path, rows_mask, ego in (("agents", on_time & ~ego_row & shown[tracks.agent_index], False), ("agents/ego", on_time & ego_row, True)):
-        if not rows_mask.any():
-            continue
-        rows = np.flatnonzero(rows_mask)
-        rows = rows[np.lexsort((tracks.agent_index[rows], tracks.t_ns[rows]))]
-        per_time = np.bincount(pos[rows], minlength=times.size)
-        ends = np.cumsum(per_time)  # the rows of selected time i are rows[ends[i] - per_time[i]:ends[i]]
-        # One Arrow string per agent, taken per box (no per-box string conversion).
-        labels = pa.array(_short_labels(tracks.agent_ids).tolist(), type=pa.utf8())
-        # Sent TRACK_TIMES_PER_SEND selected times at a time: the columns of a long drive's boxes (labels
-        # included) are never built all at once.
-        for c0 in range(0, times.size, TRACK_TIMES_PER_SEND):
-            c1 = min(c0 + TRACK_TIMES_PER_SEND, times.size)
-            part = rows[ends[c0] - per_time[c0] : ends[c1 - 1]]
-            a = tracks.agent_index[part]
-            cols = rr.Boxes2D.columns(
-                centers=_view_xy(tracks.xy_m[part], cfg.y_up),
-                half_sizes=_aabb_half_sizes(size[a], tracks.heading_rad[part]).astype(np.float32),
-                labels=labels.take(pa.array(a)),
-                colors=np.full(part.size, packed(EGO)[0]) if ego else category_color[a],
-            )
-            # Every selected time gets a row, empty where no box: a box must not linger after its agent left.
-            stream.send_columns(path, indexes=[_time_column(times[c0:c1])], columns=cols.partition(per_time[c0:c1]))
-        _static_style(stream, path, rr.Boxes2D.from_fields(radii=[R_BOX], draw_order=[Z_AGENT]))
-        stats["boxes"] += int(rows.size)
+    shown = np.ones(ov.num_agents, dtype=bool) if cfg.agents is None else np.isin(ov.agent_ids, np.array(cfg.agents, dtype=str))
+    size = np.where(np.isfinite(ov.size_m) & (ov.size_m > 0), ov.size_m, [4.5, 1.8])
+    category_color = packed(np.array([CATEGORY_COLORS.get(str(c).lower(), OTHER_AGENT) for c in ov.category], dtype=np.uint8).reshape(-1, 4))
+    # One Arrow string per agent, taken per box (no per-box string conversion).
+    labels = pa.array(_short_labels(ov.agent_ids).tolist(), type=pa.utf8())
+    paths = (("agents", False), ("agents/ego", True))
+    # A path gets a row at every selected time once it has a box anywhere (a box must not linger after its agent
+    # left); the batches before its first box are sent when that box comes, and a path without boxes gets none.
+    waiting: dict[str, list[tuple[int, int]]] = {p: [] for p, _ in paths}
+    drawn = dict.fromkeys(waiting, False)
+    empty = {ego: _box_columns(np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64), size, labels, category_color, ego, cfg)
+             for _, ego in paths}
+    for c0 in range(0, times.size, TRACK_TIMES_PER_SEND):
+        c1 = min(c0 + TRACK_TIMES_PER_SEND, times.size)
+        part_times = times[c0:c1]
+        tracks = source.at_times(part_times)
+        pos = np.searchsorted(part_times, tracks.t_ns)
+        on_time = (pos < part_times.size) & (part_times[np.minimum(pos, part_times.size - 1)] == tracks.t_ns)
+        ego_row = ov.is_ego[tracks.agent_index]
+        for (path, ego), rows_mask in zip(paths, (on_time & ~ego_row & shown[tracks.agent_index], on_time & ego_row)):
+            rows = np.flatnonzero(rows_mask)
+            if rows.size == 0 and not drawn[path]:
+                waiting[path].append((c0, c1))
+                continue
+            if not drawn[path]:
+                drawn[path] = True
+                for w0, w1 in waiting.pop(path):
+                    stream.send_columns(path, indexes=[_time_column(times[w0:w1])], columns=empty[ego].partition(np.zeros(w1 - w0, np.int64)))
+                _static_style(stream, path, rr.Boxes2D.from_fields(radii=[R_BOX], draw_order=[Z_AGENT]))
+            rows = rows[np.lexsort((tracks.agent_index[rows], tracks.t_ns[rows]))]
+            per_time = np.bincount(pos[rows], minlength=part_times.size)
+            cols = _box_columns(tracks.xy_m[rows], tracks.heading_rad[rows], tracks.agent_index[rows], size, labels, category_color, ego, cfg)
+            stream.send_columns(path, indexes=[_time_column(part_times)], columns=cols.partition(per_time))
+            stats["boxes"] += int(rows.size)
     return stats
+
+
+def _box_columns(xy: NDArrayFloat, heading: NDArrayFloat, a: np.ndarray, size: NDArrayFloat, labels: pa.Array,
+                 category_color: np.ndarray, ego: bool, cfg: RrdConfig):  # noqa: ANN202
+    """The Boxes2D columns of boxes of agents ``a`` at ``xy`` with ``heading``."""
+    return rr.Boxes2D.columns(
+        centers=_view_xy(xy, cfg.y_up),
+        half_sizes=_aabb_half_sizes(size[a], heading).astype(np.float32),
+        labels=labels.take(pa.array(a, type=pa.int64())),
+        colors=np.full(a.size, packed(EGO)[0]) if ego else category_color[a],
+    )

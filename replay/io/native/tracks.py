@@ -19,7 +19,7 @@ from replay.errors import LogFormatError
 from replay.io.native.message import RawMessage, _array, _field, _load, _short, _stamp, _strict_float32, _where
 from replay.io.native.packed import pack
 from replay.io.store.row_blocks import RowBlocks, SpilledRows
-from replay.model import Tracks
+from replay.model import TrackOverview, Tracks
 from replay.typing import NDArrayInt
 
 
@@ -189,6 +189,51 @@ class TracksAccumulator:
         self._flush()
         names, rank = self._names()
         return lambda t_lo, t_hi: self._tracks(names, rank, self._rows.select(t_lo, t_hi))
+
+    def overview(self) -> TrackOverview:
+        """The agents, times and extent of every row, read one block at a time (the rows are never built whole).
+
+        An agent's category and size are those of its row :meth:`build` keeps last: the latest time, and of rows
+        at the same time the last to arrive.
+        """
+        self._flush()
+        names, rank = self._names()
+        a = names.shape[0]
+        best_t = np.full(a, np.iinfo(np.int64).min, np.int64)
+        cat = np.zeros(a, np.int64)
+        size = np.full((a, 2), np.nan)
+        seen = np.zeros(a, bool)
+        times: list[np.ndarray] = []
+        lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+        for b in self._rows.blocks(("id", "t", "xy", "size", "cat")):
+            agent, t = rank[b["id"]], b["t"]
+            times.append(np.unique(t))
+            order = np.lexsort((np.arange(t.size), t, agent))  # the last of each agent: its latest, last arrived
+            last = order[np.r_[agent[order][1:] != agent[order][:-1], True]]
+            ag = agent[last]
+            newer = t[last] >= best_t[ag]  # a later block arrived later
+            ag, last = ag[newer], last[newer]
+            best_t[ag], cat[ag], seen[ag] = t[last], b["cat"][last], True
+            size[ag] = b["size"][last]
+            xy = b["xy"][np.all(np.isfinite(b["xy"]), axis=1)]
+            if xy.size:
+                lo, hi = np.minimum(lo, xy.min(axis=0)), np.maximum(hi, xy.max(axis=0))
+        cat_names = np.array(list(self._cat_code) or ["unknown"], dtype=str)
+        category = np.where(seen, cat_names[cat], "unknown")
+        found = bool(np.isfinite(lo).all())
+        return TrackOverview(
+            names, category, np.isin(names, np.array(sorted(self._ego), dtype=str)), size,
+            np.unique(np.concatenate(times)) if times else np.zeros(0, np.int64),
+            lo if found else None, hi if found else None,
+        )
+
+    def at_times(self) -> Callable[[np.ndarray], Tracks]:
+        """A function of sorted times giving the :class:`Tracks` of the rows observed at exactly those times
+        (every agent listed, as in :meth:`windows`). Call it once every message is added."""
+        self._flush()
+        names, rank = self._names()
+        cols = ("id", "t", "xy", "yaw", "v", "size", "cat")
+        return lambda times: self._tracks(names, rank, self._rows.select_times(times, cols))
 
     def close(self) -> None:
         """Delete the spilled rows."""

@@ -6,7 +6,9 @@ A long log's tracks are millions of rows arriving a few dozen per message. Lists
 temporary file (deleted by the OS when it is closed or the process ends, so nothing is left behind), and only
 its time range stays in memory: memory is one block, however long the log. :meth:`RowBlocks.select` reads back
 the rows of a time window (the streaming pass aligns each prediction batch against the tracks of its own
-seconds); :meth:`RowBlocks.column` reads back every row (the exporters draw the whole drive).
+seconds), :meth:`RowBlocks.select_times` the rows at given times (the recording draws its boxes a batch of
+times at a time), :meth:`RowBlocks.blocks` streams every block, and :meth:`RowBlocks.column` reads back every
+row of a column.
 
 Rows keep their arrival order in every read: a duplicated (agent, t) row resolves the same way in a window
 as in the whole log.
@@ -207,6 +209,35 @@ class RowBlocks:
                 for n in names:
                     parts[n].append(b[n])
             elif keep.any():
+                for n in names:
+                    parts[n].append(b[n][keep])
+        return {
+            n: (np.concatenate(p).astype(self._spec[n][1], copy=False) if p else self._empty(n))
+            for n, p in parts.items()
+        }
+
+    def blocks(self, names: tuple[str, ...]):  # noqa: ANN201
+        """Yield every block's columns ``names`` in arrival order (one block in memory at a time)."""
+        for b in self._blocks(names):
+            yield {n: b[n].astype(self._spec[n][1], copy=False) for n in names}
+
+    def select_times(self, times: np.ndarray, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """The rows whose time is one of the sorted ``times``, in arrival order, for columns ``names``.
+
+        Only the blocks meeting [times[0], times[-1]] are read, and only the matching rows are kept.
+        """
+        if self._time is None:
+            raise ValueError("RowBlocks.select_times needs a time column")
+        times = np.asarray(times, dtype=np.int64)
+        if times.size == 0:
+            return {n: self._empty(n) for n in names}
+        want = names if self._time in names else (*names, self._time)
+        parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
+        for b in self._blocks(want, int(times[0]), int(times[-1])):
+            t = b[self._time]
+            pos = np.minimum(np.searchsorted(times, t), times.size - 1)
+            keep = times[pos] == t
+            if keep.any():
                 for n in names:
                     parts[n].append(b[n][keep])
         return {
