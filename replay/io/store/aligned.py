@@ -319,11 +319,8 @@ def iter_stored_batches(path: Path, columns: Sequence[str], max_rows: int = 4096
 
 
 def _part_batches(part: Path, columns: list[str] | None, batch_size: int) -> Iterator[pa.RecordBatch]:
-    """The rows of one table file in batches of ``batch_size`` (the last one shorter), of ``columns`` only.
-
-    The file's record batches (one per written batch of the pass) are read one at a time, only the selected
-    columns, and cut and joined into batches of exactly ``batch_size`` rows (as Parquet's reader gave them).
-    """
+    """The rows of one table file in batches of ``batch_size`` (the last one shorter), of ``columns`` only: its
+    record batches (one per written batch of the pass), read one at a time, cut and joined to ``batch_size`` rows."""
     with pa.OSFile(str(part)) as source:
         reader = ipc.open_file(source)
         names = reader.schema.names
@@ -339,6 +336,10 @@ def _part_batches(part: Path, columns: list[str] | None, batch_size: int) -> Ite
             b = reader.get_batch(i)
             if b.num_rows == 0:
                 continue
+            if columns is not None:
+                # The reader reads a batch's whole body whatever the fields; held as views until batch_size rows
+                # are joined, every column's bodies would stay (246 MB for t0_ns on the 514 MB log): copy out.
+                b = pa.RecordBatch.from_arrays([pa.concat_arrays([c]) for c in b.columns], schema=b.schema)
             pending.append(b)
             rows += b.num_rows
             while rows >= batch_size:
