@@ -3,6 +3,7 @@ whole tracks, batch by batch, and the overview (agents, times, extent) equal to 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -107,3 +108,22 @@ def test_no_box_no_entity(sources: tuple[TrackSource, TrackSource]) -> None:
     rrd_tracks._log_tracks(spy, streamed, RrdConfig(agents=("no-such-agent",)))
     assert {c[0] for c in spy.columns} == {"agents/ego"}
     assert spy.static == ["agents/ego"]
+
+
+def test_the_main_job_never_builds_the_whole_tracks(tmp_path: Path) -> None:
+    """The table's agent count, the summary and the recording take what they need from the stored rows: the main
+    job ends with the whole tracks never built (they grew the job's peak with the log)."""
+    if not DEMO.exists():
+        pytest.skip("sample_logs/demo.mcap is absent")
+    from replay.pipeline.evaluate import CalibrationConfig
+    from replay.pipeline.main_job import MainJobOptions, main_job
+    from replay.reliability import RiskConfig
+
+    result = main_job(MainJobOptions(log=DEMO, out_dir=tmp_path, read=ReadConfig(), calibration=CalibrationConfig(),
+                                     risk=RiskConfig(), write_mcap=False))
+    source = result.alignment.contents.track_source
+    assert source._full is None
+    ov = source.overview()
+    summary = json.loads((tmp_path / "demo.summary.json").read_text())
+    assert summary["input"]["agents"] == ov.num_agents == 582  # the demo's agents, ego included
+    assert (tmp_path / "demo.rrd").stat().st_size > 1_000_000
