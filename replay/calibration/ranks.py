@@ -302,6 +302,21 @@ def _float_bisect(g, lo: NDArrayFloat, hi: NDArrayFloat, level: NDArrayFloat) ->
         b = np.where(open_ & ~ok, mid, b)
 
 
+def _reference(
+    sorted_d1: NDArrayFloat, tail: tuple[NDArrayFloat, NDArrayFloat] | None
+) -> tuple[NDArrayFloat, NDArrayInt, NDArrayFloat, NDArrayFloat]:
+    """D1 as the interpolated CDF reads it: the (C, n1) sorted reference rows, their :func:`tie_ends`, and the
+    tail's ``x_max`` and ``beta`` per cell (from ``tail``, each (T, 2), or :func:`tail_fit` when None)."""
+    n1 = sorted_d1.shape[0]
+    ref = np.asarray(sorted_d1, dtype=np.float64).reshape(n1, -1)
+    if tail is None:
+        x_max, beta = (a[0] for a in tail_fit(ref))
+    else:
+        x_max, beta = (np.asarray(a, dtype=np.float64).reshape(-1) for a in tail)
+    ref_t = np.ascontiguousarray(ref.T)
+    return ref_t, tie_ends(ref_t), x_max, beta
+
+
 def copula_radii(
     sorted_d1: NDArrayFloat, level: float | NDArrayFloat, tail: tuple[NDArrayFloat, NDArrayFloat] | None = None
 ) -> NDArrayFloat:
@@ -328,13 +343,7 @@ def copula_radii(
         ([[4.0, 0.875]], [[[5.000000000000001, 1.0]], [[6.000000000000001, 1.0]]])
     """
     n1, n_steps, _ = sorted_d1.shape
-    ref = np.asarray(sorted_d1, dtype=np.float64).reshape(n1, n_steps * 2)
-    if tail is None:
-        x_max, beta = (a[0] for a in tail_fit(ref))
-    else:
-        x_max, beta = (np.asarray(a, dtype=np.float64).reshape(n_steps * 2) for a in tail)
-    ref_t = np.ascontiguousarray(ref.T)
-    ends = tie_ends(ref_t)
+    ref_t, ends, x_max, beta = _reference(sorted_d1, tail)
     levels = np.atleast_1d(np.asarray(level, dtype=np.float64))
     lo, hi, c_a, n_b = _radius_bracket(ref_t, ends, levels, x_max, beta)
     q = _float_bisect(_bracket_cdf(lo, hi, c_a, n_b, n1, x_max, beta), lo, hi, levels[:, None])
@@ -409,13 +418,7 @@ def copula_joint_scores(
     n1, n_steps, _ = sorted_d1.shape
     n_modes = mask_d2.shape[1]
     n2 = mask_d2.shape[0] if rows is None else int(rows.size)
-    ref = np.asarray(sorted_d1, dtype=np.float64).reshape(n1, n_steps * 2)
-    if tail is None:
-        x_max, beta = (a[0] for a in tail_fit(ref))
-    else:
-        x_max, beta = (np.asarray(a, dtype=np.float64).reshape(n_steps * 2) for a in tail)
-    ref_t = np.ascontiguousarray(ref.T)
-    ends = tie_ends(ref_t)
+    ref_t, ends, x_max, beta = _reference(sorted_d1, tail)
     out = np.empty(n2, dtype=np.float64)
     # Blocks of D2 instances bound the temporaries to about _RANK_BLOCK_ELEMENTS per array.
     for sl in _row_blocks(n2, n_modes * n_steps * 2, _RANK_BLOCK_ELEMENTS):

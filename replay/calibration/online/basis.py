@@ -36,7 +36,7 @@ import numpy as np
 from replay.calibration.scores import _instance_scores, _row_blocks
 from replay.calibration.intervals import Method
 from replay.calibration.online._kernels import joint_scores_compiled
-from replay.calibration.ranks import copula_joint_scores, copula_radii, tie_ends
+from replay.calibration.ranks import copula_joint_scores, copula_radii, tail_fit, tie_ends
 from replay.jit import enabled as jit_enabled
 from replay.calibration.online.config import RANK_TOLERANCE
 from replay.typing import NDArrayBool, NDArrayFloat, NDArrayInt
@@ -54,25 +54,6 @@ def basis_half(group: np.ndarray, seed: int) -> NDArrayBool:
     salt = f"{int(seed)}/".encode()
     half = np.array([zlib.crc32(salt + k.encode()) & 1 for k in keys.tolist()], dtype=bool)
     return half[inverse.reshape(-1)]
-
-
-def tail_fit(sorted_d1: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """Per (step, direction) cell, the largest D1 value and the scale of the exponential tail above it.
-
-    The offline copula's tail (``docs/method.md``): of a cell's n1 sorted values the top ``k = ceil(sqrt(n1))``
-    are exceedances over the next one down (0 when k = n1), and the scale is their mean excess. 0 when they tie:
-    that cell has no tail, and a level beyond its largest value has an infinite radius.
-
-    Examples:
-        >>> x_max, beta = tail_fit(np.array([[1.0], [2.0], [3.0], [5.0]])[:, :, None].repeat(2, axis=2))
-        >>> x_max[0].tolist(), beta[0].tolist()  # k = 2 exceedances over 2.0: 1 and 3
-        ([5.0, 5.0], [2.0, 2.0])
-    """
-    x = np.asarray(sorted_d1, dtype=np.float64)
-    n1 = x.shape[0]
-    k = math.isqrt(n1 - 1) + 1 if n1 > 1 else n1  # ceil(sqrt(n1)), exactly
-    thr = x[n1 - k - 1] if n1 - k > 0 else np.zeros(x.shape[1:])
-    return x[-1], (x[n1 - k:] - thr).mean(axis=0)
 
 
 def _joint_scores(basis: CopulaBasis, err: np.ndarray, mask: NDArrayBool, rows: NDArrayInt,
@@ -146,10 +127,10 @@ class CopulaBasis:
             rows_d1, rows_d2: disjoint, non-empty instance indices.
         """
         d1 = np.sort(_instance_scores(err, mask, np.asarray(rows_d1, np.int64), Method.COPULA), axis=0)
-        x_max, beta = tail_fit(d1)
+        x_max, beta = (a[0].reshape(d1.shape[1:]) for a in tail_fit(d1.reshape(d1.shape[0], -1)))
         partial = cls(d1, np.zeros(0), x_max, beta)
         scores = np.sort(_joint_scores(partial, err, mask, np.asarray(rows_d2, np.int64)))
-        s_max, beta2 = (float(v[0]) for v in tail_fit(scores[:, None]))
+        s_max, beta2 = (a.item() for a in tail_fit(scores[:, None]))
         joint = (s_max, beta2) if math.isfinite(s_max) and math.isfinite(beta2) and beta2 > 0 else (math.inf, 0.0)
         return cls(d1, scores, x_max, beta, joint)
 
